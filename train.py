@@ -19,8 +19,8 @@ from msjax import parallel
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Training config file (get_config()).",
                                           lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", None, "Run directory: checkpoints, metrics.jsonl, TensorBoard.")
-_COORDINATOR = flags.DEFINE_string("coordinator", None, "host:port of process 0, for a manual multi-process run.")
-_NUM_PROCESSES = flags.DEFINE_integer("num_processes", None, "Number of processes of a manual multi-process run.")
+_COORDINATOR = flags.DEFINE_string("coordinator", None, "host:port of process 0 (manual multi-process run).")
+_NUM_PROCESSES = flags.DEFINE_integer("num_processes", None, "Number of processes (manual multi-process run).")
 _PROCESS_ID = flags.DEFINE_integer("process_id", None, "This process's index in a manual multi-process run.")
 flags.mark_flags_as_required(["config", "workdir"])
 

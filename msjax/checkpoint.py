@@ -77,7 +77,8 @@ def checkpoint_root(directory: str) -> str:
 
 
 def _is_step_directory(directory: str) -> bool:
-  return os.path.basename(directory).isdigit() and os.path.isfile(os.path.join(directory, "_CHECKPOINT_METADATA"))
+  metadata = os.path.join(directory, "_CHECKPOINT_METADATA")  # orbax writes it in every step directory
+  return os.path.basename(directory).isdigit() and os.path.isfile(metadata)
 
 
 def save_model(directory: str, params: Any, model_config: Any, step: int = 0) -> str:
@@ -100,7 +101,8 @@ def save_model(directory: str, params: Any, model_config: Any, step: int = 0) ->
   return os.path.join(directory, str(int(step)))
 
 
-def load_model(directory: str, step: int | None = None, sharding: Any = None) -> tuple[Any, ml_collections.ConfigDict]:
+def load_model(directory: str, step: int | None = None,
+               sharding: Any = None) -> tuple[Any, ml_collections.ConfigDict]:
   """Reads (params, model_config) from a model directory, a training workdir or one step of either.
 
   Without `step`, the latest checkpoint. `sharding` (default: the first local

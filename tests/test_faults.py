@@ -13,6 +13,7 @@ import pytest
 import training_run
 from msjax import checkpoint, models, parallel
 from msjax.data import pipeline
+from msjax.train import faults
 from msjax.train import optimizer as optimizer_lib
 from msjax.train import state as state_lib
 
@@ -96,3 +97,21 @@ def test_consecutive_non_finite_steps_abort_with_the_last_good_state(tmp_path, c
   saved, _ = checkpoint.load_model(workdir)
   for x, y in zip(jax.tree.leaves(saved), jax.tree.leaves(nan_params)):
     np.testing.assert_array_equal(np.asarray(x), y)
+
+
+def test_preemption_signal_is_caught_once_then_acts_as_usual():
+  before = signal.getsignal(signal.SIGINT)
+  with faults.PreemptionSignal() as preemption:
+    assert not preemption.requested()
+    os.kill(os.getpid(), signal.SIGTERM)
+    assert preemption.requested() and preemption.signal_name == "SIGTERM"
+    with pytest.raises(KeyboardInterrupt):  # a second signal is not held back
+      os.kill(os.getpid(), signal.SIGINT)
+      time.sleep(1)
+  assert signal.getsignal(signal.SIGINT) is before
+
+
+def test_bad_step_limit():
+  faults.check_bad_steps(consecutive_bad=3, bad_steps=7, step=10, limit=3)
+  with pytest.raises(faults.TooManyBadSteps, match="step 11: 4 consecutive steps"):
+    faults.check_bad_steps(consecutive_bad=4, bad_steps=8, step=11, limit=3)

@@ -29,7 +29,8 @@ def _numpy_poly(step, base, total, warmup, power):
 def test_lr_schedule_is_linear_warmup_then_poly():
   schedule = optimizer_lib.lr_schedule(5e-6, total_steps=100, warmup_steps=10, power=0.9)
   for step in (0, 5, 10, 11, 50, 99, 100, 150):
-    np.testing.assert_allclose(float(schedule(step)), _numpy_poly(step, 5e-6, 100, 10, 0.9), rtol=1e-5, atol=1e-12)
+    want = _numpy_poly(step, 5e-6, 100, 10, 0.9)
+    np.testing.assert_allclose(float(schedule(step)), want, rtol=1e-5, atol=1e-12)
   with pytest.raises(ValueError, match="warmup_steps"):
     optimizer_lib.lr_schedule(1e-3, total_steps=10, warmup_steps=10)
 
@@ -201,3 +202,29 @@ def test_validation_averages_per_image_metrics_at_the_largest_anchor():
   assert got["val/images"] == 3
   for name in ("abs_rel", "rmse", "d1"):
     np.testing.assert_allclose(got[f"val/{name}"], np.mean([m[name] for m in per_image]), rtol=1e-4)
+
+
+def test_init_from_takes_the_named_subtrees_and_checks_shapes(tmp_path):
+  mesh = parallel.make_mesh(1, 1, devices=jax.devices()[:1])
+  rng = np.random.default_rng(0)
+  tree = lambda: {"pretrained": {"w": rng.normal(size=(4, 3)).astype(np.float32)},
+                  "near_head": {"w": rng.normal(size=(3,)).astype(np.float32)}}
+  current, saved = tree(), tree()
+  zero = jnp.zeros((), jnp.int32)
+  state = state_lib.TrainState(params=jax.tree.map(jnp.asarray, current), opt_state=(), step=zero,
+                               rng=jax.random.PRNGKey(0), bad_steps=zero, consecutive_bad=zero)
+  shardings = jax.tree.map(lambda _: parallel.replicated(mesh), state)
+  checkpoint.save_model(tmp_path / "dav2", saved, {"name": "metric_solver"})
+
+  encoder_only = state_lib.load_initial_params(state, shardings, tmp_path / "dav2", subtrees=("pretrained",))
+  np.testing.assert_array_equal(encoder_only.params["pretrained"]["w"], saved["pretrained"]["w"])
+  np.testing.assert_array_equal(encoder_only.params["near_head"]["w"], current["near_head"]["w"])
+  everything = state_lib.load_initial_params(state, shardings, tmp_path / "dav2")
+  np.testing.assert_array_equal(everything.params["near_head"]["w"], saved["near_head"]["w"])
+
+  with pytest.raises(ValueError, match="has no \\['far_head'\\]"):
+    state_lib.load_initial_params(state, shardings, tmp_path / "dav2", subtrees=("far_head",))
+  saved["near_head"]["w"] = np.zeros((5,), np.float32)
+  checkpoint.save_model(tmp_path / "other", saved, {"name": "metric_solver"})
+  with pytest.raises(ValueError, match=r"\['near_head'\]\['w'\] has shape \(5,\), the model wants \(3,\)"):
+    state_lib.load_initial_params(state, shardings, tmp_path / "other")

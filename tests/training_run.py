@@ -78,8 +78,8 @@ def start(config_path, workdir, *overrides, devices=1, cache_dir, log_path=None)
   """A train.py process; its output goes to `log_path` (default WORKDIR.log)."""
   log_path = log_path or f"{workdir}.log"
   log = open(log_path, "w")
-  return subprocess.Popen(command(config_path, workdir, *overrides), cwd=REPO, env=environment(devices, cache_dir),
-                          stdout=log, stderr=subprocess.STDOUT)
+  return subprocess.Popen(command(config_path, workdir, *overrides), cwd=REPO,
+                          env=environment(devices, cache_dir), stdout=log, stderr=subprocess.STDOUT)
 
 
 def run(config_path, workdir, *overrides, devices=1, cache_dir, timeout=600) -> tuple[int, str]:

@@ -4,11 +4,12 @@ SIGTERM / SIGINT only set a flag; the loop checks it at the next step
 boundary, saves a checkpoint and returns normally (exit status 0), so a
 scheduler's preemption costs at most one step. On several processes the flag
 is OR-ed over all of them, so every process stops at the same step (an orbax
-save is collective).
+save is collective). A second signal is not caught: it acts as usual.
 """
 
 from __future__ import annotations
 
+import os
 import signal
 import threading
 
@@ -44,6 +45,11 @@ class PreemptionSignal:
 
   def _handle(self, signum, frame) -> None:
     del frame
+    if self._caught is not None:
+      # A second signal: the user does not want to wait for the step boundary.
+      signal.signal(signum, self._previous.get(signum) or signal.SIG_DFL)
+      os.kill(os.getpid(), signum)
+      return
     self._caught = signum
 
   @property

@@ -61,6 +61,30 @@ def _check_resume_config(config, saved: dict, workdir: str) -> None:
                        f"{current.get(key)!r} now); resume with the same {key} or use a new workdir")
 
 
+def _initial_state(config, workdir, checkpoints, data_iterator, model, optimizer, mesh, init_args):
+  """(state, shardings, start step): the workdir's latest checkpoint, else a fresh (or init_from) state.
+
+  Resuming restores straight into the abstract sharded state (nothing is
+  initialized first) and moves the data iterator to the saved position.
+  """
+  model_config = config.model
+  start = checkpoints.latest_step()
+  if start is not None:
+    _check_resume_config(config, checkpoints.saved_config(start), workdir)
+    abstract, shardings = abstract_train_state(model, model_config, optimizer, mesh, **init_args)
+    restored = checkpoints.restore(start, params=abstract.params, opt_state=abstract.opt_state,
+                                   progress=abstract.progress(), data_iterator=data_iterator)
+    state = abstract.replace(params=restored["params"], opt_state=restored["opt_state"])
+    logging.info("resumed %s at step %d", workdir, start)
+    return state.replace_progress(restored["progress"]), shardings, start
+  state, shardings = create_train_state(model, model_config, optimizer, mesh, **init_args)
+  if config.get("init_from"):
+    subtrees = config.get("init_params")
+    subtrees = None if subtrees is None else tuple(subtrees)
+    state = load_initial_params(state, shardings, config.init_from, subtrees)
+  return state, shardings, 0
+
+
 def train(config, workdir: str) -> dict:
   """Trains; returns dict(step=last step, stopped_by='total_steps' | 'stop_at_step' | signal name)."""
   mesh_config = config.get("mesh") or {}
@@ -83,23 +107,8 @@ def train(config, workdir: str) -> dict:
       best_mode=eval_config.get("best_mode", "min"), async_save=bool(config.get("async_checkpoints", True)))
   data_iterator = pipeline.make_train_iterator(config)
 
-  start = checkpoints.latest_step()
-  if start is not None:
-    _check_resume_config(config, checkpoints.saved_config(start), workdir)
-    abstract, shardings = abstract_train_state(model, model_config, optimizer, mesh, **init_args)
-    restored = checkpoints.restore(start, params=abstract.params, opt_state=abstract.opt_state,
-                                   progress=abstract.progress(), data_iterator=data_iterator)
-    state = abstract.replace(params=restored["params"], opt_state=restored["opt_state"])
-    state = state.replace_progress(restored["progress"])
-    logging.info("resumed %s at step %d", workdir, start)
-  else:
-    start = 0
-    state, shardings = create_train_state(model, model_config, optimizer, mesh, **init_args)
-    if config.get("init_from"):
-      subtrees = config.get("init_params")
-      state = load_initial_params(state, shardings, config.init_from,
-                                  None if subtrees is None else tuple(subtrees))
-
+  state, shardings, start = _initial_state(config, workdir, checkpoints, data_iterator, model, optimizer, mesh,
+                                           init_args)
   train_step = jit_train_step(train_step_fn(make_loss_fn(model, model_config, loss_config), optimizer),
                               mesh, shardings)
   eval_every = int(config.get("eval_every") or 0)

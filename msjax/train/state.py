@@ -95,7 +95,9 @@ def load_initial_params(state: TrainState, shardings: TrainState, directory: str
   initialization (listed in the log).
   """
   loaded, _ = checkpoint.load_model(directory)
-  flat = lambda tree: {jax.tree_util.keystr(path): leaf for path, leaf in jax.tree_util.tree_leaves_with_path(tree)}
+  def flat(tree):
+    return {jax.tree_util.keystr(path): leaf for path, leaf in jax.tree_util.tree_leaves_with_path(tree)}
+
   if subtrees is not None:
     missing = sorted(set(subtrees) - set(loaded))
     if missing:

@@ -119,7 +119,8 @@ def jit_train_step(train_step: Callable, mesh, state_shardings: TrainState) -> C
   )
 
 
-def make_eval_step(model, model_config, loss_config, mesh, params_shardings, anchor: float | None = None) -> Callable:
+def make_eval_step(model, model_config, loss_config, mesh, params_shardings,
+                   anchor: float | None = None) -> Callable:
   """eval_step(params, images uint8 [B, H, W, 3]) -> metres [B, H, W], jitted over the mesh.
 
   Metric-Solver is evaluated at one fixed anchor of the pool, by default the
