@@ -5,8 +5,9 @@
                                     [--runs 7] [--warmup 2] [--no-torch]
 
 Sides: `torch` (DAv2, transformers, eager), `one_head` (msjax's DAv2),
-`metric_solver` (one anchor: encoder + near and far heads) and `multi_anchor`
-(all 8 anchors, the encoder once). float32 on the default JAX device and on
+`metric_solver` (one anchor: encoder + near and far heads), `multi_anchor`
+(all 8 anchors, the encoder once) and `auto` (what the `auto` rule reads: the
+near head for all 8 anchors, the far head for the largest). float32 on the default JAX device and on
 PyTorch's CPU. Each timed run is one forward of a fixed batch (msjax: jitted,
 compiled during warm-up, timed to `block_until_ready`; torch: `no_grad`, eval
 mode). Prints one JSON object with the medians and all times, each side over
@@ -95,7 +96,7 @@ def main():
   parser.add_argument("--warmup", type=int, default=2)
   parser.add_argument("--no-torch", action="store_true",
                       help="msjax sides only (the resolution and batch sweeps)")
-  parser.add_argument("--sides", default="one_head,metric_solver,multi_anchor",
+  parser.add_argument("--sides", default="one_head,metric_solver,multi_anchor,auto",
                       help="comma-separated msjax sides to time")
   args = parser.parse_args()
 
@@ -115,6 +116,8 @@ def main():
           {"params": p}, x, jnp.full((x.shape[0],), 3, jnp.int32)))), solver_params),
       "multi_anchor": (jax.jit(lambda p, x: near_far(solver.apply(
           {"params": p}, x, method="multi_anchor"))), solver_params),
+      "auto": (jax.jit(lambda p, x: near_far(solver.apply(
+          {"params": p}, x, method="auto_heads"))), solver_params),
   }
 
   images = np.random.default_rng(0).normal(size=(args.batch, args.size, args.size, 3))
@@ -164,7 +167,8 @@ def main():
       "benchmark": "forward",
       "date": datetime.date.today().isoformat(),
       "model": f"{args.encoder} (Depth Anything V2-{args.encoder[-1].upper()} encoder and heads, "
-               "random weights); metric_solver: anchor 10 m; multi_anchor: all 8 anchors",
+               "random weights); metric_solver: anchor 10 m; multi_anchor: all 8 anchors; "
+               "auto: what the auto rule reads (8 near heads, the 120 m far head)",
       "input": [args.batch, args.size, args.size, 3], "dtype": "float32",
       "median_s": median,
       "times_s": times,

@@ -119,7 +119,7 @@ class _DepthFunction:
     if mode == "one_head":
       return self.model.apply(variables, x)
     if mode == AUTO:
-      return self.model.apply(variables, x, method="multi_anchor")
+      return self.model.apply(variables, x, method="auto_heads")
     return self.model.apply(variables, x, anchor_idx)
 
   def _depth(self, out, anchor_idx, *, out_size: tuple[int, int], mode: str, flip: bool):
@@ -145,18 +145,20 @@ class _DepthFunction:
                                hard=self.hard_fusion)
 
   def _auto_depth(self, out, out_size):
-    """Every anchor: maps [B, A, h, w] -> depth [B, *out_size] by the per-pixel rule."""
+    """Every anchor: near, mask_logit [B, A, h, w] and the largest anchor's far
+    [B, h, w] -> depth [B, *out_size] by the per-pixel rule."""
     order = np.argsort(self.anchors, kind="stable")
     anchors = jnp.asarray(np.asarray(self.anchors, np.float32)[order])
     b, a, h, w = out["near"].shape
-    stacked = jnp.stack([out[key][:, order] for key in ("near", "mask_logit", "far")], -1)
-    stacked = stacked.transpose(0, 2, 3, 1, 4).reshape(b, h, w, a * 3)
-    maps = _resize_maps(stacked, out_size).reshape(b, *out_size, a, 3)
-    near_m = maps[..., 0] * anchors                            # [B, H, W, A] metres
-    is_near = jax.nn.sigmoid(maps[..., 1]) > 0.5
+    stacked = jnp.stack([out[key][:, order] for key in ("near", "mask_logit")], -1)
+    stacked = stacked.transpose(0, 2, 3, 1, 4).reshape(b, h, w, a * 2)
+    maps = _resize_maps(jnp.concatenate([stacked, out["far"][..., None]], -1), out_size)
+    per_anchor = maps[..., :-1].reshape(b, *out_size, a, 2)
+    near_m = per_anchor[..., 0] * anchors                      # [B, H, W, A] metres
+    is_near = jax.nn.sigmoid(per_anchor[..., 1]) > 0.5
     first = jnp.argmax(is_near, axis=-1)                       # the smallest near anchor
     chosen = jnp.take_along_axis(near_m, first[..., None], axis=-1)[..., 0]
-    far = representation.decode_far(maps[..., -1, 2], anchors[-1], self.k, self.eps)
+    far = representation.decode_far(maps[..., -1], anchors[-1], self.k, self.eps)
     return jnp.where(is_near.any(axis=-1), chosen, far)
 
 

@@ -125,6 +125,19 @@ def test_multi_anchor_equals_loop_over_anchors(solver, images):
                                  atol=1e-5, err_msg=f"{key} anchor {a}")
 
 
+def test_auto_heads_are_every_near_head_and_the_largest_far_head(solver, images):
+  model, params, apply = solver
+  auto = jax.jit(lambda p, x: model.apply({"params": p}, x, method="auto_heads"))(params, images)
+  assert set(auto) == {"near", "mask_logit", "far"} and auto["far"].shape == (B, H, W)
+  for a in range(len(ANCHORS)):
+    out = apply({"params": params}, images, jnp.full((B,), a, jnp.int32))
+    for key in ("near", "mask_logit"):
+      np.testing.assert_allclose(np.asarray(auto[key][:, a]), np.asarray(out[key]), atol=1e-5,
+                                 err_msg=f"{key} anchor {a}")
+  largest = apply({"params": params}, images, jnp.full((B,), int(np.argmax(ANCHORS)), jnp.int32))
+  np.testing.assert_allclose(np.asarray(auto["far"]), np.asarray(largest["far"]), atol=1e-5)
+
+
 @pytest.fixture(scope="module")
 def one_head_params(solver):
   near = {k: v for k, v in solver[1]["near_head"].items()

@@ -21,7 +21,10 @@ class MetricSolver(nn.Module):
   """`apply(variables, images [B, H, W, 3], anchor_idx int [B])` ->
   dict(near, mask_logit, far), each `[B, H, W]` float32;
   `apply(variables, images, method='multi_anchor')` -> the same keys
-  `[B, A, H, W]` for every anchor of the pool, the encoder run once.
+  `[B, A, H, W]` for every anchor of the pool, the encoder run once;
+  `apply(variables, images, method='auto_heads')` -> what the `auto` rule
+  reads: near and mask_logit `[B, A, H, W]` for every anchor, far `[B, H, W]`
+  of the largest anchor only (9 heads instead of 16 for the default pool).
   `anchor_idx` indexes `anchors`; out of range gives NaN (a jitted lookup
   cannot raise).
   """
@@ -44,23 +47,41 @@ class MetricSolver(nn.Module):
     self.near_head = head(True)
     self.far_head = head(False)
 
+  def _embedding(self, anchor_idx):
+    return self.anchor_embedding(anchor_idx).astype(self.dtype)  # [B, E]
+
+  def near_outputs(self, feats, anchor_idx):
+    """The near head for one anchor index per example `[B]`: near, mask_logit `[B, H, W]`."""
+    near = self.near_head(feats, self._embedding(anchor_idx))
+    return {"near": nn.sigmoid(near["depth"].astype(jnp.float32)),
+            "mask_logit": near["mask"].astype(jnp.float32)}
+
+  def far_output(self, feats, anchor_idx):
+    """The far head for one anchor index per example `[B]`: far `[B, H, W]`."""
+    return nn.sigmoid(self.far_head(feats, self._embedding(anchor_idx))["depth"].astype(jnp.float32))
+
   def heads(self, feats, anchor_idx):
     """Both heads on encoder features for one anchor index per example `[B]`."""
-    emb = self.anchor_embedding(anchor_idx).astype(self.dtype)  # [B, E]
-    near = self.near_head(feats, emb)
-    far = self.far_head(feats, emb)
-    f32 = lambda x: x.astype(jnp.float32)
-    return {"near": nn.sigmoid(f32(near["depth"])), "mask_logit": f32(near["mask"]),
-            "far": nn.sigmoid(f32(far["depth"]))}
+    return dict(self.near_outputs(feats, anchor_idx), far=self.far_output(feats, anchor_idx))
 
   def __call__(self, images, anchor_idx):
     return self.heads(self.pretrained(images), jnp.asarray(anchor_idx, jnp.int32))
 
+  def _every_anchor(self, method, feats, batch):
+    """`method(feats, anchor_idx)` for each anchor of the pool, vmapped: outputs `[B, A, ...]`."""
+    num = len(self.anchors)
+    idx = jnp.broadcast_to(jnp.arange(num, dtype=jnp.int32)[:, None], (num, batch))  # [A, B]
+    return nn.vmap(method, variable_axes={"params": None}, split_rngs={"params": False},
+                   in_axes=(None, 0), out_axes=1)(self, feats, idx)
+
   def multi_anchor(self, images):
     feats = self.pretrained(images)
-    num, b = len(self.anchors), images.shape[0]
-    idx = jnp.broadcast_to(jnp.arange(num, dtype=jnp.int32)[:, None], (num, b))  # [A, B]
-    all_heads = nn.vmap(lambda mdl, f, i: mdl.heads(f, i),
-                        variable_axes={"params": None}, split_rngs={"params": False},
-                        in_axes=(None, 0), out_axes=1)
-    return all_heads(self, feats, idx)
+    return self._every_anchor(lambda mdl, f, i: mdl.heads(f, i), feats, images.shape[0])
+
+  def auto_heads(self, images):
+    feats = self.pretrained(images)
+    b = images.shape[0]
+    out = self._every_anchor(lambda mdl, f, i: mdl.near_outputs(f, i), feats, b)
+    largest = max(range(len(self.anchors)), key=lambda i: self.anchors[i])
+    out["far"] = self.far_output(feats, jnp.full((b,), largest, jnp.int32))
+    return out
