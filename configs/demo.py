@@ -1,23 +1,69 @@
 """Demo: a tiny ViT with both Metric-Solver heads, trained from scratch on
-procedural synthetic scenes. Minutes on 2 CPU cores.
+procedural synthetic scenes. Minutes on 2 CPU cores (`make demo`).
 
   python train.py --config configs/demo.py --workdir runs/demo
+  python -m msjax.demo --config configs/demo.py --workdir runs/demo
+
+The config argument picks one of the paper's ablations (Table 4, Fig. 5) at
+the same data, seed, steps and batch; bench/ablations.py trains all four:
+
+  python train.py --config configs/demo.py:fixed_anchor --workdir runs/ablations/fixed_anchor
+
+  full          (default) Metric-Solver: 8 anchors, near head with mask, far head
+  fixed_anchor  a pool of one anchor, 20 m (as configs/ablation_fixed_anchor.py)
+  no_mask       truncated targets, no mask loss, fusion by truncation at the anchor
+  one_head      one DPT head, sigmoid * 80 m (Depth Anything V2 metric), SiLog loss
+
+configs/ablation_*.py are the paper's own ablation runs (ViT-L on vKITTI2 and
+Hypersim); these are their toy twins.
 """
 
 import ml_collections
 from ml_collections.config_dict import placeholder
 
 ANCHORS = (2.0, 4.0, 6.0, 10.0, 20.0, 40.0, 80.0, 120.0)
+FIXED_ANCHOR = 20.0
+ONE_HEAD_MAX_DEPTH = 80.0
+VARIANTS = ("full", "fixed_anchor", "no_mask", "one_head")
+ENCODER = dict(width=96, depth=6, heads=3, mlp_ratio=4.0, ffn="mlp", taps=(1, 2, 4, 5))
+HEAD = dict(head_features=32, head_out_channels=(24, 48, 96, 96))
+# Square scenes rendered at the network's input size: training sees whole scenes
+# (flipped and colour-jittered), and the Predictor feeds test scenes as they are.
+CROP = 84
+SCENE_SIZE = (CROP, CROP)
 
 
-def get_config():
+def _model(variant):
+  common = dict(encoder=dict(ENCODER), **HEAD, interpolate_offset=0.1, dtype="float32", remat=False,
+                input_size=CROP)
+  if variant == "one_head":
+    return dict(name="one_head", relative=False, max_depth=ONE_HEAD_MAX_DEPTH, **common)
+  anchors = (FIXED_ANCHOR,) if variant == "fixed_anchor" else ANCHORS
+  return dict(name="metric_solver", anchors=anchors, anchor_dim=None, k=0.025, eps=1e-6,
+              truncated=variant == "no_mask", **common)
+
+
+def _loss(variant):
+  if variant == "one_head":
+    return dict()
+  if variant == "no_mask":
+    return dict(weights=(1.0, 1.0, 0.0), truncated=True)
+  return dict(weights=(1.0, 1.0, 0.05), truncated=False)
+
+
+def get_config(arg=None):
+  variant = arg or "full"
+  if variant not in VARIANTS:
+    raise ValueError(f"configs/demo.py: variant {variant!r}, expected one of {VARIANTS}")
   config = ml_collections.ConfigDict()
   config.seed = 0
-  config.total_steps = 600
+  # ~0.55 CPU-seconds a step: ~8 minutes on 2 free cores. Short sweeps at equal steps
+  # found lr 1e-3, batch 4 (twice the steps) and a 2x wider, deeper encoder no better.
+  config.total_steps = 1600
   config.batch_size = 8
   config.log_every = 25
-  config.checkpoint_every = 200
-  config.eval_every = 200
+  config.checkpoint_every = 400
+  config.eval_every = 400
   config.keep = 2
   config.max_consecutive_bad_steps = 20
   config.async_checkpoints = True
@@ -25,34 +71,24 @@ def get_config():
   config.init_params = placeholder(tuple)  # its top-level parameter names to take; unset: all
 
   config.mesh = dict(data=-1, fsdp=1, min_size_to_shard=2 ** 18)
+  config.model = _model(variant)
+  config.loss = _loss(variant)
 
-  config.model = dict(
-      name="metric_solver",
-      encoder=dict(width=96, depth=6, heads=3, mlp_ratio=4.0, ffn="mlp", taps=(1, 2, 4, 5)),
-      head_features=32,
-      head_out_channels=(24, 48, 96, 96),
-      interpolate_offset=0.1,
-      anchors=ANCHORS,
-      anchor_dim=None,
-      k=0.025,
-      eps=1e-6,
-      dtype="float32",
-      remat=False,
-  )
-  config.loss = dict(weights=(1.0, 1.0, 0.05), truncated=False)
-
-  scenes = dict(split="train", size=(168, 224), num_samples=4000, scene="mixed")
-  config.data = dict(sources=[dict(name="synthetic", weight=1.0, kwargs=scenes)], crop_size=(112, 112),
+  scenes = dict(split="train", size=SCENE_SIZE, num_samples=4000, scene="mixed")
+  config.data = dict(sources=[dict(name="synthetic", weight=1.0, kwargs=scenes)], crop_size=(CROP, CROP),
                      worker_count=0, prefetch=2)
 
   # From scratch, so much faster than the paper's fine-tuning rate.
-  config.optimizer = dict(lr=2e-4, head_lr_multiplier=5.0, weight_decay=0.01, b1=0.9, b2=0.999,
-                          warmup_steps=30, decay_power=0.9, end_lr_fraction=0.0, grad_clip_norm=1.0,
+  config.optimizer = dict(lr=5e-4, head_lr_multiplier=2.0, weight_decay=0.01, b1=0.9, b2=0.999,
+                          warmup_steps=50, decay_power=0.9, end_lr_fraction=0.0, grad_clip_norm=1.0,
                           accumulate_steps=1)
 
   config.eval = dict(
-      source=dict(name="synthetic", kwargs=dict(split="val", size=(168, 224), num_samples=16, scene="mixed")),
-      num_images=16, batch_size=8, crop_size=(112, 112), min_depth=1e-3, max_depth=placeholder(float),
+      source=dict(name="synthetic", kwargs=dict(split="val", size=SCENE_SIZE, num_samples=16, scene="mixed")),
+      num_images=16, batch_size=8, crop_size=(CROP, CROP), min_depth=1e-3, max_depth=placeholder(float),
       anchor=placeholder(float),
       best_metric="abs_rel", best_mode="min")
+
+  # msjax.demo and bench/ablations.py: held-out scenes of the synthetic test split.
+  config.demo = dict(test_size=SCENE_SIZE, test_scenes=24, seed=0, pictures=3)
   return config
