@@ -56,6 +56,19 @@ class PatchEmbed(nn.Module):
                    padding="VALID", dtype=self.dtype, name="proj")(images)
 
 
+def softmax_attention(q, k, v):
+  """`softmax(q k^T / sqrt(head_dim)) v` for q, k, v `[B, heads, N, head_dim]`.
+
+  Two batched matmuls over (B, heads), the softmax in float32. On XLA:CPU
+  `jax.nn.dot_product_attention` lowered to vmapped reductions that took half
+  of the ViT-S forward (bench/xla_profile.py, docs/BENCHMARKS.md).
+  """
+  q = q * jnp.asarray(q.shape[-1] ** -0.5, q.dtype)  # on q: N x head_dim products, not N x N
+  logits = jnp.einsum("bhqd,bhkd->bhqk", q, k, preferred_element_type=jnp.float32)
+  weights = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+  return jnp.einsum("bhqk,bhkd->bhqd", weights, v)
+
+
 class Attention(nn.Module):
   heads: int
   dtype: Any = jnp.float32
@@ -65,8 +78,8 @@ class Attention(nn.Module):
     b, n, d = x.shape
     qkv = nn.Dense(3 * d, dtype=self.dtype, kernel_init=dense_init, name="qkv")(x)
     # The fused qkv's output axis is laid out (3, heads, head_dim), as in torch.
-    q, k, v = jnp.moveaxis(qkv.reshape(b, n, 3, self.heads, d // self.heads), 2, 0)
-    out = jax.nn.dot_product_attention(q, k, v)  # [B, N, heads, head_dim]
+    q, k, v = qkv.reshape(b, n, 3, self.heads, d // self.heads).transpose(2, 0, 3, 1, 4)
+    out = softmax_attention(q, k, v).transpose(0, 2, 1, 3)  # [B, N, heads, head_dim]
     return nn.Dense(d, dtype=self.dtype, kernel_init=dense_init, name="proj")(
         out.reshape(b, n, d))
 
