@@ -1,7 +1,7 @@
 """The Predictor: metric depth in metres for RGB images of any size.
 
   predictor = Predictor.from_checkpoint("runs/demo")     # or a model directory
-  depth = predictor(image)                  # uint8 [H, W, 3] -> float32 [H, W], inf = sky
+  depth = predictor(image)                  # uint8 [H, W, 3] -> float32 [H, W], inf = sky (anchor 'auto')
   depth = predictor(image, anchor=10.0)     # one pool anchor, metres
   depth = predictor(image, anchor="auto")   # every anchor, per-pixel choice
   depths = predictor([img1, img2], flip_tta=True)
@@ -176,7 +176,9 @@ class Predictor:
     model_config: the model config (anchors, k, eps, truncated, input_size).
     input_size: the network's lower bound side; default the config's `input_size`, else 518.
     default_anchor: what `anchor=None` means: metres of a pool entry or 'auto';
-      default the config's `default_anchor`, else the largest pool anchor.
+      default the config's `default_anchor`, else 'auto' (docs/RESULTS.md: it
+      beat every single anchor), or the largest pool anchor for a `no_mask`
+      model, which has no mask to choose by.
     hard_fusion: threshold the near mask at 0.5 (the paper's binary mask).
     batch_size: most images per forward pass when given a list.
   """
@@ -202,7 +204,7 @@ class Predictor:
     if self.kind == "metric_solver":
       self.anchors = tuple(float(a) for a in config["anchors"])
       if default_anchor is None:
-        default_anchor = config.get("default_anchor") or max(self.anchors)
+        default_anchor = config.get("default_anchor") or (max(self.anchors) if self.truncated else AUTO)
       self.default_anchor = default_anchor
       self.anchor_mode(default_anchor)  # fail now, not at the first image
     elif self.kind == "one_head":

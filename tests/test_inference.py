@@ -150,10 +150,18 @@ def test_a_list_is_batched_by_size_and_equals_single_calls(solver):
     np.testing.assert_allclose(depth, predictor(image, anchor=10.0), rtol=1e-5, atol=1e-5)
 
 
-def test_default_anchor_is_the_largest_of_the_pool(solver):
+def test_default_anchor_is_auto(solver):
   predictor = solver["predictor"]
+  assert predictor.default_anchor == "auto"
+  np.testing.assert_array_equal(predictor(solver["image"]), predictor(solver["image"], anchor="auto"))
+
+
+def test_default_anchor_of_a_no_mask_model_is_the_largest_of_the_pool(solver):
+  config = dict(solver["config"].to_dict(), truncated=True)  # no mask to choose by: 'auto' is refused
+  predictor = Predictor(solver["model"], solver["params"], config, input_size=INPUT_SIZE)
   assert predictor.default_anchor == max(ANCHORS)
-  np.testing.assert_array_equal(predictor(solver["image"]), predictor(solver["image"], anchor=80.0))
+  with pytest.raises(ValueError, match="no_mask"):
+    predictor(solver["image"], anchor="auto")
 
 
 def test_bad_anchor_or_image_is_a_clear_error(solver):

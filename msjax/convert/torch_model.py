@@ -238,7 +238,8 @@ class MetricSolverTorch(_DepthModel):
     self.k = float(_require(config, "k"))
     self.eps = float(_require(config, "eps"))
     self.truncated = bool(config.get("truncated", False))
-    self.default_anchor = config.get("default_anchor") or max(self.anchors)
+    # As msjax.inference.Predictor: "auto" unless the model has no mask (no_mask).
+    self.default_anchor = config.get("default_anchor") or (max(self.anchors) if self.truncated else "auto")
     anchor_dim = int(config.get("anchor_dim") or config["encoder"]["width"])
     self.anchor_embedding = nn.Embedding(len(self.anchors), anchor_dim)
     self.near_head = self._head(anchor_dim=anchor_dim, mask=True)
@@ -275,7 +276,7 @@ class MetricSolverTorch(_DepthModel):
     """uint8 RGB [H, W, 3] -> float32 [H, W] metres (inf = sky), as msjax's Predictor.
 
     `anchor`: metres of a pool entry, 'auto', or None (the config's default
-    anchor, else the largest). The mask is thresholded at 0.5 (`hard_fusion`)
+    anchor, else 'auto'; the largest for a no_mask model). The mask is thresholded at 0.5 (`hard_fusion`)
     as in msjax. The head outputs are resized to the image (bilinear,
     align_corners=True) and decoded there, so sky stays inf.
     """
