@@ -38,6 +38,20 @@ def _batch(size: int, batch: int) -> dict:
 def msjax_step(size: int, batch: int, remat: bool = False):
   """A zero-argument function that runs one msjax train step to completion."""
   import jax
+
+  train_step, state, global_batch = msjax_program(size, batch, remat)
+  holder = {"state": state}
+
+  def run():
+    holder["state"], metrics = train_step(holder["state"], global_batch)
+    jax.block_until_ready(metrics["loss"])
+
+  return run
+
+
+def msjax_program(size: int, batch: int, remat: bool = False):
+  """(the jitted train step, a train state, a global batch) of msjax's step."""
+  import jax
   import ml_collections
 
   from msjax import models, parallel
@@ -54,14 +68,7 @@ def msjax_step(size: int, batch: int, remat: bool = False):
                                                   image_size=(size, size))
   train_step = step_lib.jit_train_step(
       step_lib.train_step_fn(step_lib.make_loss_fn(model, model_config, {}), optimizer), mesh, shardings)
-  host_batch = _batch(size, batch)
-  holder = {"state": state}
-
-  def run():
-    holder["state"], metrics = train_step(holder["state"], parallel.global_batch(host_batch, mesh))
-    jax.block_until_ready(metrics["loss"])
-
-  return run
+  return train_step, state, parallel.global_batch(_batch(size, batch), mesh)
 
 
 def torch_step(size: int, batch: int, remat: bool = False):
