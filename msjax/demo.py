@@ -190,8 +190,11 @@ def summary(results: dict, workdir: str) -> str:
   for scene, s in results["scenes"].items():
     model = f"{s['model']['abs_rel']:.3f} @ {s['anchor']} m"
     lines.append(f"  {scene:8} {model:>14} {s['auto']['abs_rel']:>11.3f} {s['median_baseline']['abs_rel']:>16.3f}")
+  below = [f"{scene} {100 * (1 - s['model']['abs_rel'] / s['median_baseline']['abs_rel']):.0f}%"
+           for scene, s in results["scenes"].items()]
   verdict = "better than" if results["learned"] else "NOT better than"
-  lines += [f"The model is {verdict} the per-scene median depth on both scene types.",
+  lines += [f"The model is {verdict} the per-scene median depth on both scene types "
+            f"(abs_rel below the baseline by {', '.join(below)}).",
             f"Results: {os.path.join(workdir, 'results.json')}",
             f"Pictures (input | ground truth | prediction | near mask | error): {os.path.join(workdir, 'pictures')}/"]
   return "\n".join(lines)
