@@ -25,7 +25,11 @@ status=0
 end=$(date +%s)
 # CPU time of all the demo's processes (user, system): on a busy machine, half
 # their sum is about the wall time the demo would take on 2 free cores.
-cpu=$(times | tail -n 1)
+# `times` in this shell, not in a pipeline's subshell (which has no children).
+times_file=$(mktemp)
+times > "$times_file"
+cpu=$(tail -n 1 "$times_file")
+rm -f "$times_file"
 echo "== msjax demo: $(( (end - start) / 60 )) min $(( (end - start) % 60 )) s in all (CPU user, system: $cpu);" \
   "checkpoint: $WORKDIR/checkpoints"
 exit $status
