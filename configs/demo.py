@@ -31,6 +31,10 @@ HEAD = dict(head_features=32, head_out_channels=(24, 48, 96, 96))
 # (flipped and colour-jittered), and the Predictor feeds test scenes as they are.
 CROP = 84
 SCENE_SIZE = (CROP, CROP)
+INDOOR_FRACTION = 0.7
+# One camera, as a real data set has (NYU, KITTI): with a field of view drawn
+# from 45-90 degrees, a scene's scale was hidden behind the unknown focal length.
+FOV = (60.0, 60.0)
 
 
 def _model(variant):
@@ -57,9 +61,10 @@ def get_config(arg=None):
     raise ValueError(f"configs/demo.py: variant {variant!r}, expected one of {VARIANTS}")
   config = ml_collections.ConfigDict()
   config.seed = 0
-  # ~0.55 CPU-seconds a step: ~8 minutes on 2 free cores. Short sweeps at equal steps
-  # found lr 1e-3, batch 4 (twice the steps) and a 2x wider, deeper encoder no better.
-  config.total_steps = 1600
+  # ~0.42 CPU-seconds a step: ~10 minutes on 2 free cores, so that `make demo` stays
+  # within 15 minutes with its set-up. Short sweeps at equal steps found lr 1e-3,
+  # batch 4 (twice the steps) and a 2x wider, deeper encoder no better.
+  config.total_steps = 2200
   config.batch_size = 8
   config.log_every = 25
   config.checkpoint_every = 400
@@ -74,9 +79,13 @@ def get_config(arg=None):
   config.model = _model(variant)
   config.loss = _loss(variant)
 
-  scenes = dict(split="train", size=SCENE_SIZE, num_samples=4000, scene="mixed")
-  config.data = dict(sources=[dict(name="synthetic", weight=1.0, kwargs=scenes)], crop_size=(CROP, CROP),
-                     worker_count=0, prefetch=2)
+  # Indoor rooms are the harder half (their scale is read from small cues: tiles,
+  # a door, furniture), so they get 70% of the samples. Rendered once, then cached.
+  def scenes(scene, count):
+    return dict(split="train", size=SCENE_SIZE, num_samples=count, scene=scene, fov=FOV, cache=True)
+  config.data = dict(sources=[dict(name="synthetic", weight=INDOOR_FRACTION, kwargs=scenes("indoor", 2800)),
+                              dict(name="synthetic", weight=1 - INDOOR_FRACTION, kwargs=scenes("outdoor", 1200))],
+                     crop_size=(CROP, CROP), worker_count=0, prefetch=2)
 
   # From scratch, so much faster than the paper's fine-tuning rate.
   config.optimizer = dict(lr=5e-4, head_lr_multiplier=2.0, weight_decay=0.01, b1=0.9, b2=0.999,
@@ -84,11 +93,12 @@ def get_config(arg=None):
                           accumulate_steps=1)
 
   config.eval = dict(
-      source=dict(name="synthetic", kwargs=dict(split="val", size=SCENE_SIZE, num_samples=16, scene="mixed")),
+      source=dict(name="synthetic", kwargs=dict(split="val", size=SCENE_SIZE, num_samples=16, scene="mixed",
+                                               fov=FOV)),
       num_images=16, batch_size=8, crop_size=(CROP, CROP), min_depth=1e-3, max_depth=placeholder(float),
       anchor=placeholder(float),
       best_metric="abs_rel", best_mode="min")
 
   # msjax.demo and bench/ablations.py: held-out scenes of the synthetic test split.
-  config.demo = dict(test_size=SCENE_SIZE, test_scenes=24, seed=0, pictures=3)
+  config.demo = dict(test_size=SCENE_SIZE, test_scenes=24, seed=0, pictures=3, fov=FOV)
   return config

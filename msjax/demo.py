@@ -17,7 +17,8 @@ trained on; fixed seed), and writes
 
 The metrics follow `msjax.evaluate.protocols` (synthetic_indoor: ground truth
 up to 10 m; synthetic_outdoor: up to 80 m; flip TTA). Exit status 1 when the
-model is not better than the median baseline on both scene types.
+model's abs_rel is not at least 20% below the median baseline's on both
+scene types (`LEARNED_MARGIN`).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import jax
 import numpy as np
 
 from msjax import demo_figures, viz
+from msjax.data import synthetic
 from msjax.data.sources import get_source
 from msjax.evaluate import protocols
 from msjax.evaluate.metrics import METRIC_NAMES, evaluation_mask
@@ -43,12 +45,23 @@ SCENE_TYPES = ("indoor", "outdoor")
 # Sky pixels are counted as predicted beyond the largest anchor of the pool and
 # beyond 500 m (or inf); a one_head model capped at 80 m reaches neither.
 SKY_THRESHOLDS_M = (120.0, 500.0)
+# "Clearly learned": abs_rel at the protocol's anchor at least this fraction below
+# the median baseline's, on both scene types.
+LEARNED_MARGIN = 0.2
 
 
-def test_samples(scene: str, size: Sequence[int], count: int, seed: int) -> list[dict]:
-  """The held-out scenes of one type: the synthetic test split, fixed seed."""
-  source = get_source("synthetic", split="test", scene=scene, size=tuple(size), num_samples=int(count), seed=int(seed))
+def test_samples(scene: str, size: Sequence[int], count: int, seed: int,
+                 fov: Sequence[float] = synthetic.FOV_DEGREES) -> list[dict]:
+  """The held-out scenes of one type: the synthetic test split, fixed seed, the
+  training data's camera (`fov`, degrees)."""
+  source = get_source("synthetic", split="test", scene=scene, size=tuple(size), num_samples=int(count), seed=int(seed),
+                      fov=tuple(fov))
   return [source[i] for i in range(len(source))]
+
+
+def test_fov(demo_config) -> tuple[float, float]:
+  """The field of view of the test scenes: the config's `demo.fov`, else the source's default range."""
+  return tuple(float(f) for f in demo_config.get("fov", synthetic.FOV_DEGREES))
 
 
 def protocol_of(scene: str) -> protocols.Protocol:
@@ -162,11 +175,13 @@ def run_demo(config, workdir: str) -> dict:
   near_mask = NearMask(predictor)
   results = dict(checkpoint=os.path.abspath(workdir), model=predictor.kind, train_steps=int(config.total_steps),
                  test=dict(source="synthetic", split="test", seed=int(demo_config.seed),
-                           size=list(demo_config.test_size), scenes_per_type=int(demo_config.test_scenes)),
+                           size=list(demo_config.test_size), fov=list(test_fov(demo_config)),
+                           scenes_per_type=int(demo_config.test_scenes)),
                  scenes={}, pictures=[])
   for scene in SCENE_TYPES:
     protocol = protocol_of(scene)
-    samples = test_samples(scene, demo_config.test_size, demo_config.test_scenes, demo_config.seed)
+    samples = test_samples(scene, demo_config.test_size, demo_config.test_scenes, demo_config.seed,
+                           test_fov(demo_config))
     anchor = protocol.default_anchor
     evaluated = evaluate_scenes(predictor, samples, protocol, [anchor, AUTO])
     model, auto = evaluated["anchors"][anchor_name(anchor)], evaluated["anchors"][AUTO]
@@ -176,7 +191,7 @@ def run_demo(config, workdir: str) -> dict:
         median_baseline=evaluated["median_baseline"], sky=model["sky"])
     results["pictures"] += write_scene_pictures(predictor, near_mask, samples[:int(demo_config.pictures)],
                                                 protocol, os.path.join(workdir, "pictures"), scene)
-  results["learned"] = all(s["model"]["abs_rel"] < s["median_baseline"]["abs_rel"]
+  results["learned"] = all(s["model"]["abs_rel"] <= (1 - LEARNED_MARGIN) * s["median_baseline"]["abs_rel"]
                            for s in results["scenes"].values())
   with open(os.path.join(workdir, "results.json"), "w") as f:
     json.dump(results, f, indent=2)
@@ -192,9 +207,9 @@ def summary(results: dict, workdir: str) -> str:
     lines.append(f"  {scene:8} {model:>14} {s['auto']['abs_rel']:>11.3f} {s['median_baseline']['abs_rel']:>16.3f}")
   below = [f"{scene} {100 * (1 - s['model']['abs_rel'] / s['median_baseline']['abs_rel']):.0f}%"
            for scene, s in results["scenes"].items()]
-  verdict = "better than" if results["learned"] else "NOT better than"
-  lines += [f"The model is {verdict} the per-scene median depth on both scene types "
-            f"(abs_rel below the baseline by {', '.join(below)}).",
+  verdict = "has" if results["learned"] else "has NOT"
+  lines += [f"The model {verdict} clearly learned: abs_rel below the per-scene median depth's by {', '.join(below)} "
+            f"(the bar: {100 * LEARNED_MARGIN:.0f}% on both scene types).",
             f"Results: {os.path.join(workdir, 'results.json')}",
             f"Pictures (input | ground truth | prediction | near mask | error): {os.path.join(workdir, 'pictures')}/"]
   return "\n".join(lines)

@@ -29,8 +29,8 @@ def tiny_demo_config():
   config.model.head_features, config.model.head_out_channels = tiny.head_features, tiny.head_out_channels
   config.model.input_size = 28
   config.data.crop_size = (28, 28)
-  source = config.data.sources[0]
-  config.data.sources = [dict(source, kwargs=dict(source["kwargs"], size=SIZE, num_samples=8))]
+  config.data.sources = [dict(source, kwargs=dict(source["kwargs"], size=SIZE, num_samples=8))
+                         for source in config.data.sources]
   config.demo.test_size, config.demo.test_scenes, config.demo.pictures = SIZE, 2, 1
   return config
 
@@ -69,7 +69,7 @@ def test_median_baseline_and_model_metrics_match_numpy(run):
   config, workdir, _, results = run
   predictor = Predictor.from_checkpoint(workdir)
   for scene, cap, anchor in (("indoor", 10.0, 10.0), ("outdoor", 80.0, 80.0)):
-    source = SyntheticSource(split="test", scene=scene, size=SIZE, num_samples=2, seed=0)
+    source = SyntheticSource(split="test", scene=scene, size=SIZE, num_samples=2, seed=0, fov=config.demo.fov)
     baseline, model = [], []
     for i in range(2):
       gt = source[i]["depth"]
@@ -78,9 +78,10 @@ def test_median_baseline_and_model_metrics_match_numpy(run):
       model.append(_numpy_abs_rel(predictor(source[i]["image"], anchor=anchor, flip_tta=True), gt, cap))
     entry = results["scenes"][scene]
     assert entry["images"] == 2 and entry["anchor"] == f"{anchor:g}"
+    assert results["test"]["fov"] == list(config.demo.fov)
     np.testing.assert_allclose(entry["median_baseline"]["abs_rel"], np.mean(baseline), rtol=1e-6)
     np.testing.assert_allclose(entry["model"]["abs_rel"], np.mean(model), rtol=1e-5)
-  learned = all(s["model"]["abs_rel"] < s["median_baseline"]["abs_rel"] for s in results["scenes"].values())
+  learned = all(s["model"]["abs_rel"] <= 0.8 * s["median_baseline"]["abs_rel"] for s in results["scenes"].values())
   assert results["learned"] == learned
 
 
@@ -131,3 +132,15 @@ def test_ablations_differ_from_the_full_model_only_where_ablated(variant):
 def test_unknown_variant_is_refused():
   with pytest.raises(ValueError, match="variant 'two_heads'"):
     demo.load_config(f"{CONFIG}:two_heads")
+
+
+def test_summary_states_whether_the_model_cleared_the_bar():
+  def results(indoor_rel):
+    scene = lambda rel: dict(model=dict(abs_rel=rel), auto=dict(abs_rel=rel), median_baseline=dict(abs_rel=0.5),
+                             anchor="10")
+    scenes = dict(indoor=scene(indoor_rel), outdoor=scene(0.25))
+    learned = all(s["model"]["abs_rel"] <= 0.8 * 0.5 for s in scenes.values())
+    return dict(test=dict(seed=0, scenes_per_type=2), scenes=scenes, learned=learned)
+  cleared = demo.summary(results(0.35), "runs/x")
+  assert "has clearly learned" in cleared and "indoor 30%, outdoor 50%" in cleared
+  assert "has NOT clearly learned" in demo.summary(results(0.45), "runs/x")  # 10% below only

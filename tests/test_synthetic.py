@@ -88,6 +88,19 @@ def test_deterministic_per_seed_split_and_index(indoor):
   assert not np.array_equal(reseeded[7]["depth"], a["depth"])
 
 
+def test_cache_returns_the_rendered_sample_and_copies(indoor):
+  cached = get_source("synthetic", split="train", size=SIZE, num_samples=100, scene="indoor", cache=True)
+  first = cached[3]
+  for key in ("image", "depth", "valid"):
+    np.testing.assert_array_equal(first[key], indoor[3][key])
+  first["image"][:] = 0  # what a transform writing in place would do
+  first["meta"]["id"] = "changed"
+  second = cached[3]
+  np.testing.assert_array_equal(second["image"], indoor[3]["image"])
+  assert second["meta"] == indoor[3]["meta"]
+  assert second["image"] is not cached[3]["image"]
+
+
 def test_indoor_depths_are_inside_the_room(indoor):
   longest = np.sqrt(10.0**2 + 10.0**2 + 4.0**2)  # rooms are at most 10 x 10 x 4 m
   for index in range(6):
@@ -117,6 +130,19 @@ def test_field_of_view_and_image_content(outdoor):
     fov = np.degrees(2 * np.arctan(min(SIZE) / 2 / sample["meta"]["focal"]))
     assert 45 <= fov <= 90
     assert sample["image"].std() > 10, "a textured image, not a flat colour"
+
+
+def test_one_camera_fixes_the_focal_length_and_nothing_else():
+  size = (15, 21)  # odd sides: the middle pixel's ray is the optical axis for any focal length
+  narrow, wide = (get_source("synthetic", size=size, num_samples=5, scene="indoor", fov=(f, f)) for f in (50, 80))
+  for index in range(3):
+    a, b = narrow[index], wide[index]
+    assert a["meta"]["focal"] == pytest.approx(7.5 / np.tan(np.radians(25)))
+    assert b["meta"]["focal"] == pytest.approx(7.5 / np.tan(np.radians(40)))
+    assert a["depth"][7, 10] == pytest.approx(b["depth"][7, 10], rel=1e-6), "the same room and camera pose"
+    assert not np.array_equal(a["depth"], b["depth"])
+  with pytest.raises(ValueError, match="fov"):
+    get_source("synthetic", fov=(90, 45))
 
 
 def test_mixed_scenes_and_argument_errors():

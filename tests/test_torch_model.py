@@ -107,7 +107,7 @@ def test_fuse_auto_is_the_per_pixel_rule():
   near = rng.uniform(0, 1, (b, a, h, w)).astype(np.float32)
   logit = rng.normal(0, 2, (b, a, h, w)).astype(np.float32)
   logit[0, :, 0, 0] = -5.0  # no anchor says near
-  far = rng.uniform(1e-7, 1, (b, a, h, w)).astype(np.float32)
+  far = rng.uniform(1e-7, 1, (b, h, w)).astype(np.float32)  # the 40 m anchor's
   got = torch_model.fuse_auto(*map(torch.from_numpy, (near, logit, far)), anchors, 0.025, 1e-6).numpy()
   want = np.empty((b, h, w), np.float32)
   by_depth = np.argsort(anchors)
@@ -116,7 +116,7 @@ def test_fuse_auto_is_the_per_pixel_rule():
     if chosen:
       want[i, y, x] = anchors[chosen[0]] * near[i, chosen[0], y, x]
     else:
-      want[i, y, x] = rep.decode_far(far[i, by_depth[-1], y, x], anchors[by_depth[-1]])
+      want[i, y, x] = rep.decode_far(far[i, y, x], anchors[by_depth[-1]])
   np.testing.assert_allclose(got, want, rtol=1e-6)
   assert got[0, 0, 0] > 40.0
 
@@ -193,6 +193,17 @@ def test_predict_matches_msjax_predictor(tiny_pair, anchor, hard, flip):
     clear = decided(torch.sigmoid(logit).numpy()).all(axis=1)  # [B, H, W]
     keep = clear[0] & clear[1][:, ::-1] if flip else clear[0]
   assert_same_depth(want, got, keep)
+
+
+def test_auto_heads_are_the_all_anchor_outputs_auto_reads(tiny_pair):
+  torch_net = tiny_pair[2]
+  x = torch_model.preprocess(np.random.default_rng(6).integers(0, 256, (30, 44, 3), dtype=np.uint8))
+  with torch.no_grad():
+    every, auto = torch_net.forward_all_anchors(x), torch_net.auto_heads(x)
+  largest = int(np.argmax(torch_net.anchors))
+  for key in ("near", "mask_logit"):
+    torch.testing.assert_close(auto[key], every[key], rtol=1e-5, atol=1e-6)
+  torch.testing.assert_close(auto["far"], every["far"][:, largest], rtol=1e-5, atol=1e-6)
 
 
 def test_predict_rejects_an_anchor_outside_the_pool(tiny_pair):

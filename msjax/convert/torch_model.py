@@ -78,14 +78,15 @@ def fuse_truncated(d_sn, d_tf, anchor, k: float, eps: float):
 
 def fuse_auto(near, mask_logit, far, anchors, k: float, eps: float):
   """Per pixel: the near depth of the smallest anchor whose mask says near, else the far
-  depth of the largest anchor. `near`, `mask_logit`, `far`: [B, A, H, W] for `anchors`."""
+  depth of the largest anchor. `near`, `mask_logit`: [B, A, H, W] for `anchors`; `far`:
+  [B, H, W], the largest anchor's (the only far output the rule reads)."""
   order = sorted(range(len(anchors)), key=lambda i: anchors[i])
-  near, mask_logit, far = near[:, order], mask_logit[:, order], far[:, order]
+  near, mask_logit = near[:, order], mask_logit[:, order]
   anchors = torch.tensor([anchors[i] for i in order], dtype=near.dtype, device=near.device)
   says_near = torch.sigmoid(mask_logit) > 0.5
   first = says_near.to(torch.uint8).argmax(dim=1, keepdim=True)  # [B, 1, H, W], 0 where none does
   near_depth = decode_near(near, anchors[:, None, None]).gather(1, first)[:, 0]
-  far_depth = decode_far(far[:, -1], anchors[-1], k, eps)
+  far_depth = decode_far(far, anchors[-1], k, eps)
   return torch.where(says_near.any(dim=1), near_depth, far_depth)
 
 
@@ -257,12 +258,28 @@ class MetricSolverTorch(_DepthModel):
     return self._heads(self.pretrained(images, self.taps), grid, anchor_idx)
 
   def forward_all_anchors(self, images):
-    """The encoder once, the heads for every anchor: dict of [B, A, H, W]."""
+    """The encoder once, both heads for every anchor: dict of [B, A, H, W]."""
     grid = self._grid(images)
     features = self.pretrained(images, self.taps)
     idx = torch.zeros(images.shape[0], dtype=torch.long, device=images.device)
     outs = [self._heads(features, grid, idx + a) for a in range(len(self.anchors))]
     return {key: torch.stack([o[key] for o in outs], dim=1) for key in outs[0]}
+
+  def auto_heads(self, images):
+    """What the `auto` rule reads, as msjax's `MetricSolver.auto_heads`: the near
+    head for every anchor (near, mask_logit [B, A, H, W]) and the far head for the
+    largest anchor only (far [B, H, W]): A + 1 head runs instead of 2A."""
+    grid = self._grid(images)
+    features = self.pretrained(images, self.taps)
+    idx = torch.zeros(images.shape[0], dtype=torch.long, device=images.device)
+    near = []
+    for a in range(len(self.anchors)):
+      depth, mask_logit = self.near_head(features, grid, self.anchor_embedding(idx + a))
+      near.append((torch.sigmoid(depth), mask_logit))
+    largest = max(range(len(self.anchors)), key=lambda i: self.anchors[i])
+    far, _ = self.far_head(features, grid, self.anchor_embedding(idx + largest))
+    return dict(near=torch.stack([n for n, _ in near], 1), mask_logit=torch.stack([m for _, m in near], 1),
+                far=torch.sigmoid(far))
 
   def depth(self, outputs, anchor: float, hard_fusion: bool = True):
     """Metres from one anchor's outputs (dict of [B, H, W]); inf where infinitely far."""
@@ -286,7 +303,7 @@ class MetricSolverTorch(_DepthModel):
     if anchor == "auto":
       if self.truncated:
         raise ValueError("anchor 'auto' needs the near mask; this no_mask (truncated) model has none")
-      outs = {key: resize_to(v.float(), size) for key, v in self.forward_all_anchors(x).items()}
+      outs = {key: resize_to(v.float(), size) for key, v in self.auto_heads(x).items()}
       depth = fuse_auto(outs["near"], outs["mask_logit"], outs["far"], self.anchors, self.k, self.eps)
     else:
       idx = self.anchor_index(anchor)

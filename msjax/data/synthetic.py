@@ -326,10 +326,16 @@ def _outdoor_scene(rng):
   return scene, pose
 
 
-def render_scene(rng: np.random.Generator, size: tuple[int, int], scene_type: str):
+FOV_DEGREES = (45.0, 90.0)
+
+
+def render_scene(rng: np.random.Generator, size: tuple[int, int], scene_type: str,
+                 fov_degrees: tuple[float, float] = FOV_DEGREES):
   """Draws and renders one scene.
 
-  The field of view, 45-90 degrees, spans the shorter image side.
+  The field of view, uniform in `fov_degrees` (low, high; equal for one
+  camera), spans the shorter image side. The draws do not depend on the range:
+  a scene differs between two ranges only in its field of view.
   Returns (image uint8 [H, W, 3], depth float32 [H, W] planar metres with inf
   for sky, focal length in pixels).
   """
@@ -337,7 +343,7 @@ def render_scene(rng: np.random.Generator, size: tuple[int, int], scene_type: st
     raise ValueError(f"scene type must be one of {SCENE_TYPES}, got {scene_type!r}")
   height, width = size
   scene, (position, yaw, pitch, roll) = (_indoor_scene if scene_type == "indoor" else _outdoor_scene)(rng)
-  fov = np.radians(rng.uniform(45, 90))
+  fov = np.radians(rng.uniform(*fov_degrees))
   camera = Camera(position=position, rotation=look_rotation(yaw, pitch, roll),
                   focal=float(min(height, width) / 2 / np.tan(fov / 2)), height=height, width=width)
   rays = camera_rays(camera)
