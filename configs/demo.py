@@ -26,7 +26,9 @@ FIXED_ANCHOR = 20.0
 ONE_HEAD_MAX_DEPTH = 80.0
 VARIANTS = ("full", "fixed_anchor", "no_mask", "one_head")
 ENCODER = dict(width=96, depth=6, heads=3, mlp_ratio=4.0, ffn="mlp", taps=(1, 2, 4, 5))
-HEAD = dict(head_features=32, head_out_channels=(24, 48, 96, 96))
+# 8 hidden features instead of DAv2's 32 in the heads' last layer: it runs at the
+# full 84 px, and was a fifth of the step's time at 32.
+HEAD = dict(head_features=32, head_out_channels=(24, 48, 96, 96), head_hidden_features=8)
 # Square scenes rendered at the network's input size: training sees whole scenes
 # (flipped and colour-jittered), and the Predictor feeds test scenes as they are.
 CROP = 84
@@ -61,8 +63,8 @@ def get_config(arg=None):
     raise ValueError(f"configs/demo.py: variant {variant!r}, expected one of {VARIANTS}")
   config = ml_collections.ConfigDict()
   config.seed = 0
-  # ~0.42 CPU-seconds a step: ~10 minutes on 2 free cores, so that `make demo` stays
-  # within 15 minutes with its set-up. Short sweeps at equal steps found lr 1e-3,
+  # ~0.38 CPU-seconds a step: ~8.5 minutes on 2 free cores, so that `make demo` stays
+  # well within 15 minutes with its set-up. Short sweeps at equal steps found lr 1e-3,
   # batch 4 (twice the steps) and a 2x wider, deeper encoder no better.
   config.total_steps = 2200
   config.batch_size = 8

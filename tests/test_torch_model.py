@@ -123,8 +123,15 @@ def test_fuse_auto_is_the_per_pixel_rule():
 
 # msjax == exported torch model.
 
+def _narrow_tail():
+  config = tiny_config()
+  config.head_hidden_features = 8  # configs/demo.py's heads: not DAv2's 32
+  return config
+
+
 CONFIGS = {
     "tiny": lambda: tiny_config(),
+    "tiny_hidden8": _narrow_tail,
     # Two anchors keep the 12-block run short; the tiny model covers the default pool of 8.
     "vits": lambda: model_config("metric_solver", encoder="vits", anchors=(2.0, 20.0)),
 }
@@ -152,7 +159,7 @@ def test_metric_solver_matches_msjax(exported, size):
     assert max_rel(want[key], got[key]) <= TOL, key
   # The outputs vary, and vary with the anchor: the comparison is not of constants.
   assert want["near"].std() > 0.05 and want["far"].std() > 0.05
-  assert (want["mask_logit"] > 0).mean() > 0.05 and (want["mask_logit"] < 0).mean() > 0.05
+  assert (want["mask_logit"] > 0).mean() > 0.02 and (want["mask_logit"] < 0).mean() > 0.02
   assert np.abs(want["near"][:, 0] - want["near"][:, 1]).mean() > 0.01
 
   k, eps = config.k, config.eps

@@ -23,6 +23,7 @@ The JSON config (`torch_config` in msjax/convert/torch_export.py writes it):
   encoder_name     'vits' | 'vitb' | 'vitl' | 'vitg' | 'custom' (for messages)
   interpolate_offset   DINOv2's position-embedding offset (0.1)
   head_features, head_out_channels   the DPT head widths
+  head_hidden_features               the last hidden layer's width (default 32, DAv2's)
   anchors, anchor_dim, k, eps, truncated (the no_mask ablation), default_anchor
                                                                 Metric-Solver
   relative, max_depth                                           one_head
@@ -155,7 +156,8 @@ class _DepthModel(nn.Module):
 
   def _head(self, **kwargs):
     return DPTHead(self.config["encoder"]["width"], _require(self.config, "head_features"),
-                   _require(self.config, "head_out_channels"), **kwargs)
+                   _require(self.config, "head_out_channels"),
+                   hidden=int(self.config.get("head_hidden_features") or 32), **kwargs)
 
   def _grid(self, images):
     p = self.pretrained.patch_size

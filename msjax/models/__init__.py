@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from msjax.models.dpt import HIDDEN_FEATURES
 from msjax.models.layers import normalize_images
 from msjax.models.metric_solver import MetricSolver
 from msjax.models.one_head import OneHead
@@ -33,6 +34,7 @@ def build_model(model_config):
       encoder=encoder_spec(config["encoder"]),
       head_features=int(config["head_features"]),
       head_out_channels=tuple(int(c) for c in config["head_out_channels"]),
+      head_hidden_features=int(config.get("head_hidden_features") or HIDDEN_FEATURES),
       interpolate_offset=float(config.get("interpolate_offset", 0.1)),
       dtype=DTYPES[dtype],
       remat=bool(config.get("remat", False)),

@@ -75,10 +75,11 @@ class FeatureFusionBlock(nn.Module):
 class Scratch(nn.Module):
   """DAv2's `scratch`: the fusion path and the output convolutions.
 
-  Returns (last hidden feature `[B, H, W, 32]`, depth logit `[B, H, W, 1]`).
+  Returns (last hidden feature `[B, H, W, hidden_features]`, depth logit `[B, H, W, 1]`).
   """
   features: int
   dtype: Any = jnp.float32
+  hidden_features: int = HIDDEN_FEATURES
 
   @nn.compact
   def __call__(self, feats, out_size):
@@ -92,7 +93,7 @@ class Scratch(nn.Module):
     path = fusion(1)(path, l1)
     out = conv3x3(f // 2, "output_conv1", self.dtype)(path)
     out = layers.resize_bilinear(out, out_size, align_corners=True)
-    hidden = nn.relu(conv3x3(HIDDEN_FEATURES, "output_conv2_0", self.dtype)(out))
+    hidden = nn.relu(conv3x3(self.hidden_features, "output_conv2_0", self.dtype)(out))
     return hidden, conv1x1(1, "output_conv2_2", self.dtype)(hidden)
 
 
@@ -108,6 +109,7 @@ class DPTHead(nn.Module):
   out_channels: Sequence[int]
   with_mask: bool = False
   dtype: Any = jnp.float32
+  hidden_features: int = HIDDEN_FEATURES  # DAv2's 32; fewer make a small model's full-resolution tail cheaper
 
   @nn.compact
   def __call__(self, feats, anchor_embedding=None):
@@ -122,7 +124,7 @@ class DPTHead(nn.Module):
         x = x + shift[:, None, None, :]
       x = conv1x1(c[i], f"projects_{i}", self.dtype)(x)
       pyramid.append(resize_layer(i, c[i], self.dtype)(x))
-    hidden, depth = Scratch(self.features, self.dtype, name="scratch")(
+    hidden, depth = Scratch(self.features, self.dtype, self.hidden_features, name="scratch")(
         pyramid, (h * PATCH, w * PATCH))
     out = {"depth": depth[..., 0]}
     if self.with_mask:

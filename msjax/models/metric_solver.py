@@ -13,7 +13,7 @@ from typing import Any, Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
-from msjax.models.dpt import DPTHead
+from msjax.models.dpt import HIDDEN_FEATURES, DPTHead
 from msjax.models.vit import DINOv2
 
 
@@ -36,6 +36,7 @@ class MetricSolver(nn.Module):
   interpolate_offset: float = 0.1
   dtype: Any = jnp.float32
   remat: bool = False
+  head_hidden_features: int = HIDDEN_FEATURES
 
   def setup(self):
     self.pretrained = DINOv2(**self.encoder, interpolate_offset=self.interpolate_offset,
@@ -43,7 +44,8 @@ class MetricSolver(nn.Module):
     self.anchor_embedding = nn.Embed(len(self.anchors),
                                      self.anchor_dim or self.encoder["width"])
     head = lambda with_mask: DPTHead(self.head_features, tuple(self.head_out_channels),
-                                     with_mask=with_mask, dtype=self.dtype)
+                                     with_mask=with_mask, dtype=self.dtype,
+                                     hidden_features=self.head_hidden_features)
     self.near_head = head(True)
     self.far_head = head(False)
 

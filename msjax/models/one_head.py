@@ -11,7 +11,7 @@ from typing import Any
 import flax.linen as nn
 import jax.numpy as jnp
 
-from msjax.models.dpt import DPTHead
+from msjax.models.dpt import HIDDEN_FEATURES, DPTHead
 from msjax.models.vit import DINOv2
 
 
@@ -25,12 +25,13 @@ class OneHead(nn.Module):
   interpolate_offset: float = 0.1
   dtype: Any = jnp.float32
   remat: bool = False
+  head_hidden_features: int = HIDDEN_FEATURES
 
   def setup(self):
     self.pretrained = DINOv2(**self.encoder, interpolate_offset=self.interpolate_offset,
                              dtype=self.dtype, remat=self.remat)
     self.depth_head = DPTHead(self.head_features, tuple(self.head_out_channels),
-                              dtype=self.dtype)
+                              dtype=self.dtype, hidden_features=self.head_hidden_features)
 
   def __call__(self, images):
     logit = self.depth_head(self.pretrained(images))["depth"].astype(jnp.float32)

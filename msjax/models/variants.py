@@ -6,6 +6,7 @@ A model config is a dict / ConfigDict:
                      (width, depth, heads, mlp_ratio, taps[, ffn, grid])
   head_features      DPT fusion width        (defaults: the published ones for
   head_out_channels  the four projection widths  a named encoder, tiny for a dict)
+  head_hidden_features  the last hidden layer's width, at full resolution (32, DAv2's)
   interpolate_offset DINOv2's position-embedding offset (0.1)
   dtype              compute dtype 'float32' | 'bfloat16' (params stay float32)
   remat              rematerialize each ViT block in the backward pass
