@@ -384,12 +384,13 @@ def results_markdown(report: dict, names, out: str) -> str:
          if m["load_average"] >= 0.5 * m["cpus"] else "(nothing else was running)."),
       "",
       "Everything here is trained from scratch on the procedural scenes of `msjax/data/synthetic.py` (rooms 2-10 m, "
-      "streets with sky) for minutes on a CPU: a tiny ViT, not the paper's ViT-L fine-tuned on seven datasets. "
+      "streets with sky; 70% rooms, one 60-degree camera, as `configs/demo.py` says) for minutes on a CPU: a tiny ViT, not the paper's ViT-L fine-tuned on seven datasets. "
       "The numbers test the method's mechanics (anchors, masks, far branch, sky) at toy scale; they are not "
       "comparable with the paper's.",
       "",
       f"Test set: the synthetic source's `test` split (never trained on), seed {test['seed']}, {test['scenes']} indoor "
-      f"and {test['scenes']} outdoor scenes of {test['size'][0]}x{test['size'][1]} pixels. Metrics per image, then "
+      f"and {test['scenes']} outdoor scenes of {test['size'][0]}x{test['size'][1]} pixels, field of view "
+      f"{'-'.join(f'{f:g}' for f in sorted(set(test['fov'])))} degrees. Metrics per image, then "
       "averaged; indoor ground truth up to 10 m, outdoor up to 80 m, flip TTA, hard fusion "
       "(`msjax.evaluate.protocols`).",
       "",
