@@ -99,16 +99,30 @@ def test_consecutive_non_finite_steps_abort_with_the_last_good_state(tmp_path, c
     np.testing.assert_array_equal(np.asarray(x), y)
 
 
+def _wait_for(condition, seconds=2.0):
+  """A signal sent to this process may be handled by the main thread a moment
+  after `os.kill` returns when other threads (jax's, grain's) exist."""
+  deadline = time.monotonic() + seconds
+  while not condition() and time.monotonic() < deadline:
+    time.sleep(0.01)
+  return condition()
+
+
 def test_preemption_signal_is_caught_once_then_acts_as_usual():
-  before = signal.getsignal(signal.SIGINT)
-  with faults.PreemptionSignal() as preemption:
-    assert not preemption.requested()
-    os.kill(os.getpid(), signal.SIGTERM)
-    assert preemption.requested() and preemption.signal_name == "SIGTERM"
-    with pytest.raises(KeyboardInterrupt):  # a second signal is not held back
-      os.kill(os.getpid(), signal.SIGINT)
-      time.sleep(1)
-  assert signal.getsignal(signal.SIGINT) is before
+  # SIGINT's handler as in an interactive shell: a background job (`cmd &` in a
+  # script, as CI may run) inherits SIGINT ignored, and a restored SIG_IGN raises nothing.
+  outer = signal.signal(signal.SIGINT, signal.default_int_handler)
+  try:
+    with faults.PreemptionSignal() as preemption:
+      assert not preemption.requested()
+      os.kill(os.getpid(), signal.SIGTERM)
+      assert _wait_for(preemption.requested) and preemption.signal_name == "SIGTERM"
+      with pytest.raises(KeyboardInterrupt):  # a second signal is not held back
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(2)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+  finally:
+    signal.signal(signal.SIGINT, outer)
 
 
 def test_bad_step_limit():
