@@ -17,6 +17,7 @@ import os
 from msjax import checkpoint
 from msjax.convert import dav2
 from msjax.models import encoder_spec
+from msjax.models.dpt import HIDDEN_FEATURES
 
 FORMATS = ("safetensors", "pth")
 DTYPES = ("float32", "bfloat16")
@@ -33,7 +34,7 @@ def torch_config(model_config) -> dict:
       encoder_name=encoder if isinstance(encoder, str) else "custom",
       head_features=msjax_config["head_features"],
       head_out_channels=msjax_config["head_out_channels"],
-      head_hidden_features=int(msjax_config.get("head_hidden_features") or 32),
+      head_hidden_features=int(msjax_config.get("head_hidden_features") or HIDDEN_FEATURES),
       interpolate_offset=msjax_config.get("interpolate_offset", 0.1),
       input_size=msjax_config.get("input_size") or INPUT_SIZE,
   )
