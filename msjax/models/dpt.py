@@ -13,7 +13,7 @@ from typing import Any, Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
-from msjax.models import layers
+from msjax.models import conv, layers
 from msjax.models.vit import PATCH
 
 HIDDEN_FEATURES = 32  # DAv2's head_features_2: width of the last hidden layer
@@ -21,12 +21,14 @@ PAD1 = ((1, 1), (1, 1))
 
 
 def conv3x3(features, name, dtype, use_bias=True, strides=1):
+  if strides == 1:  # conv.Conv: a kernel gradient XLA:CPU runs several times faster
+    return conv.Conv(features, (3, 3), padding=PAD1, use_bias=use_bias, dtype=dtype, name=name)
   return nn.Conv(features, (3, 3), strides=(strides, strides), padding=PAD1,
                  use_bias=use_bias, dtype=dtype, name=name)
 
 
 def conv1x1(features, name, dtype):
-  return nn.Conv(features, (1, 1), padding="VALID", dtype=dtype, name=name)
+  return conv.Conv(features, (1, 1), dtype=dtype, name=name)
 
 
 def resize_layer(i: int, channels: int, dtype):

@@ -1,0 +1,132 @@
+"""A stride-1 convolution with a faster kernel gradient on CPU.
+
+XLA:CPU differentiates `lax.conv_general_dilated` with respect to its kernel
+as a convolution over `[C, H, W, B]` layouts: the input and the output
+gradient are both transposed so that the batch is the minor axis, and that
+convolution runs at ~15 GFLOP/s (bench/conv_grad.py). For the DPT heads'
+convs at full resolution it was the largest part of the train step.
+
+The kernel gradient is a sum of shifted products,
+
+  dK[i, j] = sum_{b, h, w} x_pad[b, h + i, w + j, :]^T dy[b, h, w, :].
+
+With both maps flattened channels-last (dy padded to x's padded width) a
+shift by (i, j) is a shift of the flattened row index by i * W_pad + j, so
+each tap is a `[rows, C_in]^T [rows, C_out]` matmul over contiguous rows: no
+transposes. The rows are taken a cache-sized chunk at a time, all taps per
+chunk: over the whole map, each tap would read all of x from memory, and on
+this machine memory, not arithmetic, was the limit. The forward and the
+input gradient stay XLA's: they run at the forward's speed.
+
+Only on CPU (`lax.platform_dependent`), and only for maps larger than two
+chunks; elsewhere the kernel gradient is XLA's.
+
+`Conv` is a drop-in for `flax.linen.Conv` with stride 1: the same parameter
+names, shapes and initializers, so checkpoints and the DAv2 converter do
+not change.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+CHUNK_BYTES = 512 * 1024  # one chunk of x per kernel-gradient step: fits in L2 with its dy
+Padding = tuple[tuple[int, int], tuple[int, int]]
+_NHWC = ("NHWC", "HWIO", "NHWC")
+
+
+def _conv(x, kernel, padding: Padding):
+  return lax.conv_general_dilated(x, kernel, (1, 1), padding, dimension_numbers=_NHWC)
+
+
+def kernel_gradient(x, dy, kernel_shape: Sequence[int], padding: Padding, chunk: int | None = None):
+  """dK `[kh, kw, C_in, C_out]` (float32) of a stride-1 conv, from x
+  `[B, H, W, C_in]` and the output gradient dy `[B, Ho, Wo, C_out]`, `chunk`
+  flattened rows of each image at a time (default: ~512 KB of x)."""
+  kh, kw = kernel_shape[:2]
+  b, c, d = x.shape[0], x.shape[-1], dy.shape[-1]
+  xp = jnp.pad(x, ((0, 0), *padding, (0, 0)))
+  hp, wp = xp.shape[1:3]
+  ho, wo = dy.shape[1:3]
+  rows = hp * wp  # per image: the batch stays its own axis, so it can stay sharded
+  shifts = [i * wp + j for i in range(kh) for j in range(kw)]
+  # dy on the padded grid, zeros in the extra rows and columns: their products
+  # with whatever a shifted x holds there (the next row) vanish. Its last
+  # nonzero row is `rows - 1 - largest shift`, so its first `n` rows meet
+  # every shifted x without reading past the end.
+  n = rows - shifts[-1]
+  chunk = chunk or _chunk_rows(c)
+  steps = -(-n // chunk)
+  dy_flat = jnp.pad(dy, ((0, 0), (0, hp - ho), (0, wp - wo), (0, 0))).reshape(b, rows, d)
+  dy_flat = jnp.pad(dy_flat[:, :n], ((0, 0), (0, steps * chunk - n), (0, 0)))
+  x_flat = jnp.pad(xp.reshape(b, rows, c), ((0, 0), (0, steps * chunk + shifts[-1] - rows), (0, 0)))
+  per_image = (((1,), (1,)), ((0,), (0,)))  # contract rows, batch over images
+
+  def add_chunk(total, step):
+    xs = lax.dynamic_slice_in_dim(x_flat, step * chunk, chunk + shifts[-1], axis=1)
+    dys = lax.dynamic_slice_in_dim(dy_flat, step * chunk, chunk, axis=1)
+    taps = [lax.dot_general(xs[:, s:s + chunk], dys, per_image, preferred_element_type=jnp.float32)
+            for s in shifts]
+    return total + jnp.stack(taps, axis=1), None
+
+  total, _ = lax.scan(add_chunk, jnp.zeros((b, kh * kw, c, d), jnp.float32), jnp.arange(steps))
+  return total.sum(0).reshape(kh, kw, c, d)
+
+
+def _chunk_rows(channels: int) -> int:
+  """Rows per chunk: ~512 KB of x (a power of two, 512-8192 rows)."""
+  return int(np.clip(2 ** round(np.log2(CHUNK_BYTES / (4 * channels))), 512, 8192))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def conv2d(x, kernel, padding: Padding):
+  """Stride-1 conv: x `[B, H, W, C_in]`, kernel `[kh, kw, C_in, C_out]`, explicit
+  padding ((top, bottom), (left, right)) -> `[B, Ho, Wo, C_out]`."""
+  return _conv(x, kernel, padding)
+
+
+def _conv2d_fwd(x, kernel, padding):
+  return _conv(x, kernel, padding), (x, kernel)
+
+
+def _conv2d_bwd(padding, residuals, dy):
+  x, kernel = residuals
+  _, input_vjp = jax.vjp(lambda x_: _conv(x_, kernel, padding), x)
+  (dx,) = input_vjp(dy)
+  xla_gradient = lambda x, dy: jax.vjp(lambda k: _conv(x, k, padding), kernel)[1](dy)[0]
+  if x.shape[1] * x.shape[2] < 2 * _chunk_rows(x.shape[-1]):
+    return dx, xla_gradient(x, dy)  # a map that fits in cache: XLA's is as fast
+  # Only XLA:CPU's kernel gradient is slow; GPUs and TPUs keep their own.
+  dk = lax.platform_dependent(
+      x, dy, cpu=lambda x, dy: kernel_gradient(x, dy, kernel.shape, padding).astype(kernel.dtype),
+      default=xla_gradient)
+  return dx, dk
+
+
+conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
+
+
+class Conv(nn.Module):
+  """`nn.Conv(features, kernel_size, padding=...)` with stride 1 and explicit padding."""
+  features: int
+  kernel_size: tuple[int, int]
+  padding: Padding = ((0, 0), (0, 0))
+  use_bias: bool = True
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):  # [B, H, W, C_in] -> [B, Ho, Wo, features]
+    kernel = self.param("kernel", nn.initializers.lecun_normal(),
+                        (*self.kernel_size, x.shape[-1], self.features), jnp.float32)
+    bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32) if self.use_bias else None
+    x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+    padding = tuple(tuple(int(p) for p in side) for side in self.padding)
+    y = conv2d(x, kernel, padding)
+    return y if bias is None else y + bias

@@ -1,0 +1,79 @@
+"""msjax.models.conv: the chunked kernel gradient against a NumPy reference,
+the custom-gradient conv against XLA's own, and the module against nn.Conv."""
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import lax
+
+from msjax.models import conv
+
+
+def numpy_kernel_gradient(x, dy, kh, kw, padding):
+  """dK[i, j] = sum over b, h, w of x_pad[b, h + i, w + j, :]^T dy[b, h, w, :]."""
+  xp = np.pad(x, ((0, 0), *padding, (0, 0))).astype(np.float64)
+  ho, wo = dy.shape[1:3]
+  out = np.zeros((kh, kw, x.shape[-1], dy.shape[-1]))
+  for i in range(kh):
+    for j in range(kw):
+      out[i, j] = np.einsum("bhwc,bhwd->cd", xp[:, i:i + ho, j:j + wo], dy)
+  return out
+
+
+def xla_conv(x, kernel, padding):
+  return lax.conv_general_dilated(x, kernel, (1, 1), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+CASES = [  # (x shape, kernel hw, padding, chunk)
+    ((2, 9, 11, 3), (3, 3), ((1, 1), (1, 1)), 16),   # several chunks, a partial last one
+    ((1, 6, 5, 4), (3, 3), ((1, 1), (1, 1)), 1000),  # one chunk longer than the map
+    ((2, 7, 8, 5), (1, 1), ((0, 0), (0, 0)), 9),     # 1x1: one tap
+    ((2, 8, 9, 2), (3, 3), ((0, 0), (0, 0)), 7),     # no padding: output smaller than x
+    ((1, 10, 7, 3), (3, 2), ((0, 2), (1, 0)), 5),    # uneven kernel and padding
+]
+
+
+@pytest.mark.parametrize("shape,kernel_hw,padding,chunk", CASES)
+def test_kernel_gradient_matches_numpy(shape, kernel_hw, padding, chunk):
+  rng = np.random.default_rng(0)
+  x = rng.normal(size=shape).astype(np.float32)
+  kh, kw = kernel_hw
+  ho = shape[1] + sum(padding[0]) - kh + 1
+  wo = shape[2] + sum(padding[1]) - kw + 1
+  dy = rng.normal(size=(shape[0], ho, wo, 6)).astype(np.float32)
+  got = conv.kernel_gradient(jnp.asarray(x), jnp.asarray(dy), (kh, kw), padding, chunk=chunk)
+  np.testing.assert_allclose(np.asarray(got), numpy_kernel_gradient(x, dy, kh, kw, padding),
+                             rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("shape", [(2, 64, 70, 64), (1, 5, 6, 8)])  # chunked path; XLA's path
+def test_conv2d_value_and_gradients_match_xla(shape):
+  rng = np.random.default_rng(1)
+  x = jnp.asarray(rng.normal(size=shape), jnp.float32)
+  kernel = jnp.asarray(rng.normal(size=(3, 3, shape[-1], 16)) * 0.1, jnp.float32)
+  dy = jnp.asarray(rng.normal(size=shape[:3] + (16,)), jnp.float32)
+  padding = ((1, 1), (1, 1))
+  if shape[0] == 2:  # make sure this case exercises the chunked kernel gradient
+    assert shape[1] * shape[2] >= 2 * conv._chunk_rows(shape[-1])
+  ours, ours_vjp = jax.vjp(lambda x, k: conv.conv2d(x, k, padding), x, kernel)
+  theirs, theirs_vjp = jax.vjp(lambda x, k: xla_conv(x, k, padding), x, kernel)
+  np.testing.assert_allclose(ours, theirs, rtol=0, atol=0)
+  for a, b in zip(jax.jit(ours_vjp)(dy), theirs_vjp(dy)):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
+
+
+def test_conv_module_is_a_drop_in_for_flax_conv():
+  x = jnp.asarray(np.random.default_rng(2).normal(size=(2, 7, 9, 5)), jnp.float32)
+  key = jax.random.key(3)
+  for ours, flax_conv in [
+      (conv.Conv(4, (3, 3), padding=((1, 1), (1, 1))), nn.Conv(4, (3, 3), padding=((1, 1), (1, 1)))),
+      (conv.Conv(4, (1, 1), use_bias=False), nn.Conv(4, (1, 1), padding="VALID", use_bias=False)),
+  ]:
+    params = ours.init(key, x)
+    flax_params = flax_conv.init(key, x)
+    assert jax.tree.map(jnp.shape, params) == jax.tree.map(jnp.shape, flax_params)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(flax_params)):
+      np.testing.assert_array_equal(a, b)  # same names, shapes and initializers
+    np.testing.assert_allclose(ours.apply(params, x), flax_conv.apply(params, x), rtol=1e-6, atol=1e-6)
