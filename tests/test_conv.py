@@ -48,7 +48,7 @@ def test_kernel_gradient_matches_numpy(shape, kernel_hw, padding, chunk):
                              rtol=1e-5, atol=1e-4)
 
 
-@pytest.mark.parametrize("shape", [(2, 64, 70, 64), (1, 5, 6, 8)])  # chunked path; XLA's path
+@pytest.mark.parametrize("shape", [(2, 96, 98, 64), (1, 5, 6, 8)])  # chunked path; XLA's path
 def test_conv2d_value_and_gradients_match_xla(shape):
   rng = np.random.default_rng(1)
   x = jnp.asarray(rng.normal(size=shape), jnp.float32)
@@ -56,7 +56,7 @@ def test_conv2d_value_and_gradients_match_xla(shape):
   dy = jnp.asarray(rng.normal(size=shape[:3] + (16,)), jnp.float32)
   padding = ((1, 1), (1, 1))
   if shape[0] == 2:  # make sure this case exercises the chunked kernel gradient
-    assert shape[1] * shape[2] >= 2 * conv._chunk_rows(shape[-1])
+    assert shape[1] * shape[2] >= conv.MIN_CHUNKS * conv._chunk_rows(shape[-1])
   ours, ours_vjp = jax.vjp(lambda x, k: conv.conv2d(x, k, padding), x, kernel)
   theirs, theirs_vjp = jax.vjp(lambda x, k: xla_conv(x, k, padding), x, kernel)
   np.testing.assert_allclose(ours, theirs, rtol=0, atol=0)

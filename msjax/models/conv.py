@@ -18,8 +18,8 @@ chunk: over the whole map, each tap would read all of x from memory, and on
 this machine memory, not arithmetic, was the limit. The forward and the
 input gradient stay XLA's: they run at the forward's speed.
 
-Only on CPU (`lax.platform_dependent`), and only for maps larger than two
-chunks; elsewhere the kernel gradient is XLA's.
+Only on CPU (`lax.platform_dependent`), and only for maps of at least
+`MIN_CHUNKS` chunks per image; elsewhere the kernel gradient is XLA's.
 
 `Conv` is a drop-in for `flax.linen.Conv` with stride 1: the same parameter
 names, shapes and initializers, so checkpoints and the DAv2 converter do
@@ -38,6 +38,7 @@ import numpy as np
 from jax import lax
 
 CHUNK_BYTES = 512 * 1024  # one chunk of x per kernel-gradient step: fits in L2 with its dy
+MIN_CHUNKS = 4  # smaller maps (per image) keep XLA's kernel gradient
 Padding = tuple[tuple[int, int], tuple[int, int]]
 _NHWC = ("NHWC", "HWIO", "NHWC")
 
@@ -101,8 +102,8 @@ def _conv2d_bwd(padding, residuals, dy):
   _, input_vjp = jax.vjp(lambda x_: _conv(x_, kernel, padding), x)
   (dx,) = input_vjp(dy)
   xla_gradient = lambda x, dy: jax.vjp(lambda k: _conv(x, k, padding), kernel)[1](dy)[0]
-  if x.shape[1] * x.shape[2] < 2 * _chunk_rows(x.shape[-1]):
-    return dx, xla_gradient(x, dy)  # a map that fits in cache: XLA's is as fast
+  if x.shape[1] * x.shape[2] < MIN_CHUNKS * _chunk_rows(x.shape[-1]):
+    return dx, xla_gradient(x, dy)  # a small map: XLA's is as fast (bench/conv_grad.py)
   # Only XLA:CPU's kernel gradient is slow; GPUs and TPUs keep their own.
   dk = lax.platform_dependent(
       x, dy, cpu=lambda x, dy: kernel_gradient(x, dy, kernel.shape, padding).astype(kernel.dtype),
