@@ -3,10 +3,11 @@ and PyTorch's, alternating in one process.
 
   .venv/bin/python bench/conv_grad.py [--runs 5] [--batch 2]
 
-Each side computes, for x `[B, H, W, C_in]` and a 3x3 kernel (padding 1), the
-forward and both gradients (input and kernel) of `conv(relu(x))`, the ViT-S
-DPT heads' pattern at their resolutions for a 518x518 input; `kernel_only`
-rows time the kernel gradient alone. msjax and XLA are jitted; PyTorch is
+Each side computes, for x `[B, H, W, C_in]` and a 3x3 kernel (padding 1) or a
+1x1 kernel, the forward and both gradients (input and kernel) of
+`conv(relu(x))`, the ViT-S DPT heads' pattern at their resolutions for a
+518x518 input; `kernel_only` rows time the kernel gradient alone. msjax's
+side is `msjax.models.conv.convolve`, what the heads run. msjax and XLA are jitted; PyTorch is
 eager, `torch.ops.aten.convolution_backward` for the kernel gradient alone.
 Prints one JSON object: medians of `--runs` runs after one warm-up, each
 side's time over PyTorch's, and the largest kernel-gradient difference
@@ -33,13 +34,21 @@ from jax import lax
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from msjax.models import conv  # noqa: E402
 
-# (H = W, C_in, C_out): output_conv2_0 at 518, output_conv1 at 296, refinenet1 at 148, refinenet2 at 74.
-SHAPES = ((518, 32, 32), (296, 64, 32), (148, 64, 64), (74, 64, 64))
-PADDING = ((1, 1), (1, 1))
+# (H = W, C_in, C_out, kernel side): 3x3 output_conv2_0 at 518, output_conv1 at
+# 296, refinenet1's units at 148, refinenet2's at 74; 1x1 output_conv2_2 at 518
+# and refinenet1's out_conv at 296.
+SHAPES = ((518, 32, 32, 3), (296, 64, 32, 3), (148, 64, 64, 3), (74, 64, 64, 3), (518, 32, 1, 1), (296, 64, 64, 1))
 
 
 def xla_conv(x, kernel):
-  return lax.conv_general_dilated(x, kernel, (1, 1), PADDING, dimension_numbers=("NHWC", "HWIO", "NHWC"))
+  pad = kernel.shape[0] // 2
+  return lax.conv_general_dilated(x, kernel, (1, 1), ((pad, pad), (pad, pad)),
+                                  dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+def msjax_conv(x, kernel):
+  pad = kernel.shape[0] // 2
+  return conv.convolve(x, kernel, ((pad, pad), (pad, pad)))
 
 
 def jax_sides(conv_fn):
@@ -64,12 +73,12 @@ def main() -> int:
   args = parser.parse_args()
   torch.set_num_threads(os.cpu_count())
   xla_both, xla_kernel = jax_sides(xla_conv)
-  ours_both, ours_kernel = jax_sides(lambda x, k: conv.conv2d(x, k, PADDING))
+  ours_both, ours_kernel = jax_sides(msjax_conv)
   rows = []
-  for size, c_in, c_out in SHAPES:
+  for size, c_in, c_out, side in SHAPES:
     rng = np.random.default_rng(0)
     x = rng.normal(size=(args.batch, size, size, c_in)).astype(np.float32)
-    kernel = (rng.normal(size=(3, 3, c_in, c_out)) * 0.05).astype(np.float32)
+    kernel = (rng.normal(size=(side, side, c_in, c_out)) * 0.05).astype(np.float32)
     dy = rng.normal(size=(args.batch, size, size, c_out)).astype(np.float32)
     jx, jk, jdy = map(jnp.asarray, (x, kernel, dy))
     tx = torch.from_numpy(x.transpose(0, 3, 1, 2).copy()).requires_grad_()
@@ -78,10 +87,10 @@ def main() -> int:
 
     def torch_both():
       tx.grad = tk.grad = None
-      torch.nn.functional.conv2d(torch.relu(tx), tk, padding=1).backward(tdy)
+      torch.nn.functional.conv2d(torch.relu(tx), tk, padding=side // 2).backward(tdy)
 
     def torch_kernel():
-      torch.ops.aten.convolution_backward(tdy, tx.detach(), tk.detach(), None, (1, 1), (1, 1), (1, 1),
+      torch.ops.aten.convolution_backward(tdy, tx.detach(), tk.detach(), None, (1, 1), (side // 2,) * 2, (1, 1),
                                           False, (0, 0), 1, (False, True, False))
 
     sides = {
@@ -103,7 +112,7 @@ def main() -> int:
           times[name].append(median_time(fn, 1)[1][0])
       medians = {name: statistics.median(t) for name, t in times.items()}
       rows.append(dict(
-          what=what, input=[args.batch, size, size, c_in], c_out=c_out,
+          what=what, input=[args.batch, size, size, c_in], kernel=[side, side, c_in, c_out],
           median_s={k: round(v, 4) for k, v in medians.items()},
           over_torch={k: round(v / medians["torch"], 2) for k, v in medians.items()},
           runs_s={k: [round(t, 4) for t in v] for k, v in times.items()},
