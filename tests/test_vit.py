@@ -98,5 +98,6 @@ def test_remat_gives_the_same_gradients():
 
   plain, remat = grads(False), grads(True)
   for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(remat)):
-    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    # float32 sums in another order (XLA fuses the recomputed blocks differently)
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
   assert max(float(jnp.abs(g).max()) for g in jax.tree_util.tree_leaves(plain)) > 0

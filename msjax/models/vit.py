@@ -11,10 +11,10 @@ from __future__ import annotations
 from typing import Any, Sequence
 
 import flax.linen as nn
-import jax
 import jax.numpy as jnp
 
 from msjax.models import layers
+from msjax.models.attention import softmax_attention
 
 PATCH = 14
 LN_EPS = 1e-6
@@ -54,19 +54,6 @@ class PatchEmbed(nn.Module):
   def __call__(self, images):  # [B, H, W, 3] -> [B, h, w, D]
     return nn.Conv(self.width, (PATCH, PATCH), strides=(PATCH, PATCH),
                    padding="VALID", dtype=self.dtype, name="proj")(images)
-
-
-def softmax_attention(q, k, v):
-  """`softmax(q k^T / sqrt(head_dim)) v` for q, k, v `[B, heads, N, head_dim]`.
-
-  Two batched matmuls over (B, heads), the softmax in float32. On XLA:CPU
-  `jax.nn.dot_product_attention` lowered to vmapped reductions that took half
-  of the ViT-S forward (bench/xla_profile.py, docs/BENCHMARKS.md).
-  """
-  q = q * jnp.asarray(q.shape[-1] ** -0.5, q.dtype)  # on q: N x head_dim products, not N x N
-  logits = jnp.einsum("bhqd,bhkd->bhqk", q, k, preferred_element_type=jnp.float32)
-  weights = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-  return jnp.einsum("bhqk,bhkd->bhqd", weights, v)
 
 
 class Attention(nn.Module):

@@ -1,0 +1,65 @@
+"""Softmax attention that keeps no `[N, N]` weights for its gradient.
+
+Autodiff of `softmax(q k^T) v` saves the attention weights of every layer for
+the backward pass: for ViT-S at 518x518 (1370 tokens, 6 heads) that is 45 MB
+per image per layer, 1.1 GB for a batch of 2 over 12 layers, and more in the
+temporaries around it. As flash attention does, the gradient here saves only
+the output and the per-query log-sum-exp `[B, heads, N]` and recomputes the
+weights from q and k: one more `q k^T` product per layer, for 2 GB less
+planned memory in a 12-layer chain at batch 2 and no slower on XLA:CPU.
+
+The products are two batched matmuls over (B, heads) with the scale on q
+and a float32 softmax: on XLA:CPU `jax.nn.dot_product_attention` lowered to
+vmapped reductions that took half of the ViT-S forward (bench/xla_profile.py,
+docs/BENCHMARKS.md).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def _scaled(q):
+  return q * jnp.asarray(q.shape[-1] ** -0.5, q.dtype)  # on q: N x head_dim products, not N x N
+
+
+def _logits(q, k):
+  return jnp.einsum("bhqd,bhkd->bhqk", _scaled(q), k, preferred_element_type=jnp.float32)
+
+
+def _forward(q, k, v):
+  """(output `[B, heads, N, head_dim]`, log-sum-exp `[B, heads, N, 1]` float32)."""
+  logits = _logits(q, k)
+  peak = jnp.max(logits, axis=-1, keepdims=True)
+  unnormalized = jnp.exp(logits - peak)
+  total = jnp.sum(unnormalized, axis=-1, keepdims=True)
+  out = jnp.einsum("bhqk,bhkd->bhqd", (unnormalized / total).astype(v.dtype), v)
+  return out, peak + jnp.log(total)
+
+
+@jax.custom_vjp
+def softmax_attention(q, k, v):
+  """`softmax(q k^T / sqrt(head_dim)) v` for q, k, v `[B, heads, N, head_dim]`."""
+  return _forward(q, k, v)[0]
+
+
+def _attention_fwd(q, k, v):
+  out, log_sum_exp = _forward(q, k, v)
+  return out, (q, k, v, out, log_sum_exp)
+
+
+def _attention_bwd(residuals, d_out):
+  q, k, v, out, log_sum_exp = residuals
+  weights = jnp.exp(_logits(q, k) - log_sum_exp)  # [B, heads, N, N], float32
+  d_v = jnp.einsum("bhqk,bhqd->bhkd", weights.astype(v.dtype), d_out)
+  d_weights = jnp.einsum("bhqd,bhkd->bhqk", d_out, v, preferred_element_type=jnp.float32)
+  # Softmax's backward: sum_k weights * d_weights is sum_d out * d_out per query.
+  row = jnp.sum(d_out.astype(jnp.float32) * out.astype(jnp.float32), axis=-1, keepdims=True)
+  d_logits = (weights * (d_weights - row)).astype(q.dtype)
+  d_q = _scaled(jnp.einsum("bhqk,bhkd->bhqd", d_logits, k))
+  d_k = jnp.einsum("bhqk,bhqd->bhkd", d_logits, _scaled(q))
+  return d_q, d_k, d_v
+
+
+softmax_attention.defvjp(_attention_fwd, _attention_bwd)

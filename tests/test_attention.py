@@ -1,0 +1,34 @@
+"""msjax.models.attention against jax.nn.dot_product_attention: values and
+gradients (its custom backward recomputes the weights)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from msjax.models.attention import softmax_attention
+
+
+def reference(q, k, v):  # [B, heads, N, head_dim]; jax's API is [B, N, heads, head_dim]
+  t = lambda x: x.transpose(0, 2, 1, 3)
+  return t(jax.nn.dot_product_attention(t(q), t(k), t(v)))
+
+
+@pytest.mark.parametrize("shape", [(2, 3, 17, 8), (1, 6, 50, 64)])
+def test_attention_value_and_gradients_match_jax(shape):
+  rng = np.random.default_rng(0)
+  q, k, v, d_out = (jnp.asarray(rng.normal(size=shape) * 2, jnp.float32) for _ in range(4))
+  ours, ours_vjp = jax.vjp(softmax_attention, q, k, v)
+  theirs, theirs_vjp = jax.vjp(reference, q, k, v)
+  np.testing.assert_allclose(ours, theirs, rtol=1e-5, atol=1e-5)
+  for name, a, b in zip("qkv", jax.jit(ours_vjp)(d_out), theirs_vjp(d_out)):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4, err_msg=f"d_{name}")
+
+
+def test_attention_gradient_saves_no_weights():
+  """The residuals of the backward are q, k, v, the output and one value per
+  query: nothing of size N x N."""
+  q = k = v = jnp.zeros((1, 2, 64, 8))
+  residuals = jax.vjp(softmax_attention, q, k, v)[1]
+  sizes = [leaf.size for leaf in jax.tree.leaves(residuals)]
+  assert max(sizes) == q.size, sizes
