@@ -6,7 +6,8 @@
 Runs: the 518x518 batch-1 forward against PyTorch (bench/forward.py), the
 msjax-only sweeps over resolution (392, 518, 728; batch 1) and batch (1, 2, 4;
 518), the per-op profile of the one-anchor forward (bench/xla_profile.py), the
-train step against PyTorch (bench/train_step.py), the data pipeline
+DPT heads' conv gradients (bench/conv_grad.py), the train step against
+PyTorch (bench/train_step.py), the data pipeline
 (bench/data.py) and the GPU script (bench/gpu.py: "not measured" without one).
 `--quick` lowers the run counts (a smoke test, not numbers to publish).
 """
@@ -32,6 +33,7 @@ def jobs(quick: bool) -> list[tuple[str, list[str]]]:
   return ([("forward_518_b1", ["forward.py"] + (runs if quick else ["--runs", "7", "--warmup", "2"]))]
           + [(name, args + runs) for name, args in sweep]
           + [("profile_forward_518_b1", ["xla_profile.py", "--program", "forward", "--runs", "2" if quick else "3"]),
+             ("conv_grad", ["conv_grad.py", "--runs", "2" if quick else "5"]),
              ("train_step", ["train_step.py", "--rounds", "2" if quick else "5"]),
              ("data", ["data.py", "--seconds", "2" if quick else "3"]),
              ("gpu", ["gpu.py"])])
