@@ -8,16 +8,21 @@ the output and the per-query log-sum-exp `[B, heads, N]` and recomputes the
 weights from q and k: one more `q k^T` product per layer, for 2 GB less
 planned memory in a 12-layer chain at batch 2 and no slower on XLA:CPU.
 
-The products are two batched matmuls over (B, heads) with the scale on q
-and a float32 softmax: on XLA:CPU `jax.nn.dot_product_attention` lowered to
-vmapped reductions that took half of the ViT-S forward (bench/xla_profile.py,
-docs/BENCHMARKS.md).
+The products are two matmuls with the scale on q and a float32 softmax: on
+XLA:CPU `jax.nn.dot_product_attention` lowered to vmapped reductions that
+took half of the ViT-S forward (bench/xla_profile.py, docs/BENCHMARKS.md).
+The forward runs them one (image, head) at a time (`lax.map`): XLA fuses
+each head's products and softmax into one kernel, and one head's weights
+(7.5 MB at 1370 tokens) stay nearer the cache than all heads' (the ViT-S
+forward 8-16% faster on CPU, measured in one process against the batched
+form). The backward stays batched: mapped, it was no faster.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 
 def _scaled(q):
@@ -28,7 +33,7 @@ def _logits(q, k):
   return jnp.einsum("bhqd,bhkd->bhqk", _scaled(q), k, preferred_element_type=jnp.float32)
 
 
-def _forward(q, k, v):
+def _forward_dense(q, k, v):
   """(output `[B, heads, N, head_dim]`, log-sum-exp `[B, heads, N, 1]` float32)."""
   logits = _logits(q, k)
   peak = jnp.max(logits, axis=-1, keepdims=True)
@@ -36,6 +41,15 @@ def _forward(q, k, v):
   total = jnp.sum(unnormalized, axis=-1, keepdims=True)
   out = jnp.einsum("bhqk,bhkd->bhqd", (unnormalized / total).astype(v.dtype), v)
   return out, peak + jnp.log(total)
+
+
+def _forward(q, k, v):
+  """`_forward_dense` one (image, head) at a time: the `[N, N]` weights of
+  one head stay closer to the cache than those of all heads at once."""
+  b, h, n, d = q.shape
+  per_head = lambda x: x.reshape(b * h, 1, 1, n, x.shape[-1])
+  out, log_sum_exp = lax.map(lambda qkv: _forward_dense(*qkv), (per_head(q), per_head(k), per_head(v)))
+  return out.reshape(b, h, n, -1), log_sum_exp.reshape(b, h, n, 1)
 
 
 @jax.custom_vjp
