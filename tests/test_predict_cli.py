@@ -51,7 +51,9 @@ def test_all_four_formats_are_written_and_readable(tmp_path, model_dir, capsys):
 
   millimetres = cv2.imread(str(out / "room_depth_mm.png"), cv2.IMREAD_UNCHANGED)
   assert millimetres.dtype == np.uint16 and millimetres.shape == (H, W)
-  want = np.where(finite, np.clip(np.round(np.where(finite, depth, 0) * 1000.0), 0, 65535), 0)
+  # In float64, as the writer: in float32, 36.2125 m * 1000 is a tie (36212.5) that rounds down.
+  metres = depth.astype(np.float64)
+  want = np.where(finite, np.clip(np.round(np.where(finite, metres, 0) * 1000.0), 0, 65535), 0)
   np.testing.assert_array_equal(millimetres, want.astype(np.uint16))
 
   color = Image.open(out / "room_color.png")
