@@ -36,7 +36,7 @@ import transformers
 from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
 
 from msjax.convert import dav2
-from msjax.models import ANCHORS, ENCODERS, HEADS, build_model
+from msjax.models import ANCHORS, ENCODERS, HEADS, attention, build_model
 
 MATMUL_SIDE = 2048
 
@@ -80,9 +80,12 @@ def matmul_gflops(runs: int) -> float:
   return 2 * MATMUL_SIDE ** 3 / statistics.median(times) / 1e9
 
 
-def flops(compiled) -> float:
-  """XLA's FLOP count of one call (cost_analysis of the compiled program)."""
-  cost = compiled.cost_analysis()
+def flops(fn, params, x) -> float:
+  """XLA's FLOP count of one call of the jitted `fn`, traced afresh with the
+  attention batched over heads (`attention.batched_forward`: XLA counts the
+  body of the CPU forward's loop over heads once)."""
+  with attention.batched_forward():
+    cost = jax.jit(lambda *a: fn.__wrapped__(*a)).lower(params, x).compile().cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
   return float(cost.get("flops", float("nan")))
 
@@ -161,7 +164,7 @@ def main():
   peak = matmul_gflops(args.runs)
 
   median = {name: statistics.median(t) for name, t in times.items()}
-  flop_count = {name: flops(c) for name, c in compiled.items()}
+  flop_count = {name: flops(*programs[name], x_jax) for name in compiled}
   achieved = {name: flop_count[name] / median[name] / 1e9 for name in flop_count}
   result = {
       "benchmark": "forward",

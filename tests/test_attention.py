@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from msjax.models import attention
 from msjax.models.attention import softmax_attention
 
 
@@ -32,3 +33,18 @@ def test_attention_gradient_saves_no_weights():
   residuals = jax.vjp(softmax_attention, q, k, v)[1]
   sizes = [leaf.size for leaf in jax.tree.leaves(residuals)]
   assert max(sizes) == q.size, sizes
+
+
+def test_batched_forward_gives_the_same_attention():
+  """Under `batched_forward` (what the benchmarks count FLOPs with) the CPU
+  forward is batched over heads instead of looped: the same values."""
+  rng = np.random.default_rng(1)
+  q, k, v = (jnp.asarray(rng.normal(size=(2, 3, 40, 16)), jnp.float32) for _ in range(3))
+  looped = jax.jit(lambda *a: softmax_attention(*a))(q, k, v)
+  with attention.batched_forward():
+    batched = jax.jit(lambda *a: softmax_attention(*a))(q, k, v)
+    batched_jaxpr = str(jax.make_jaxpr(lambda *a: softmax_attention(*a))(q, k, v))
+  # Fresh functions each time: jax caches traces per function object.
+  looped_jaxpr = str(jax.make_jaxpr(lambda *a: softmax_attention(*a))(q, k, v))
+  assert "scan" in looped_jaxpr and "scan" not in batched_jaxpr
+  np.testing.assert_allclose(looped, batched, rtol=1e-6, atol=1e-6)

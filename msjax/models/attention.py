@@ -11,7 +11,7 @@ planned memory in a 12-layer chain at batch 2 and no slower on XLA:CPU.
 The products are two matmuls with the scale on q and a float32 softmax: on
 XLA:CPU `jax.nn.dot_product_attention` lowered to vmapped reductions that
 took half of the ViT-S forward (bench/xla_profile.py, docs/BENCHMARKS.md).
-The forward runs them one (image, head) at a time (`lax.map`): XLA fuses
+On CPU the forward runs them one (image, head) at a time (`lax.map`): XLA fuses
 each head's products and softmax into one kernel, and one head's weights
 (7.5 MB at 1370 tokens) stay nearer the cache than all heads' (the ViT-S
 forward 8-16% faster on CPU, measured in one process against the batched
@@ -19,6 +19,9 @@ form). The backward stays batched: mapped, it was no faster.
 """
 
 from __future__ import annotations
+
+import contextlib
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -43,7 +46,7 @@ def _forward_dense(q, k, v):
   return out, peak + jnp.log(total)
 
 
-def _forward(q, k, v):
+def _forward_per_head(q, k, v):
   """`_forward_dense` one (image, head) at a time: the `[N, N]` weights of
   one head stay closer to the cache than those of all heads at once."""
   b, h, n, d = q.shape
@@ -52,18 +55,45 @@ def _forward(q, k, v):
   return out.reshape(b, h, n, -1), log_sum_exp.reshape(b, h, n, 1)
 
 
-@jax.custom_vjp
+_PER_HEAD_ON_CPU = [True]
+
+
+def _forward(q, k, v, per_head_on_cpu: bool):
+  # Per head on CPU only: on GPUs and TPUs a loop over heads would serialize
+  # small kernels.
+  cpu = _forward_per_head if per_head_on_cpu else _forward_dense
+  return lax.platform_dependent(q, k, v, cpu=cpu, default=_forward_dense)
+
+
+@contextlib.contextmanager
+def batched_forward():
+  """Within it, functions traced afresh (jax caches traces per function
+  object) use the batched forward on CPU too: for XLA's cost analysis, which
+  counts a loop's body once (the arithmetic is the same)."""
+  _PER_HEAD_ON_CPU[0] = False
+  try:
+    yield
+  finally:
+    _PER_HEAD_ON_CPU[0] = True
+
+
 def softmax_attention(q, k, v):
   """`softmax(q k^T / sqrt(head_dim)) v` for q, k, v `[B, heads, N, head_dim]`."""
-  return _forward(q, k, v)[0]
+  return _attention(q, k, v, _PER_HEAD_ON_CPU[0])
 
 
-def _attention_fwd(q, k, v):
-  out, log_sum_exp = _forward(q, k, v)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _attention(q, k, v, per_head_on_cpu):
+  return _forward(q, k, v, per_head_on_cpu)[0]
+
+
+def _attention_fwd(q, k, v, per_head_on_cpu):
+  out, log_sum_exp = _forward(q, k, v, per_head_on_cpu)
   return out, (q, k, v, out, log_sum_exp)
 
 
-def _attention_bwd(residuals, d_out):
+def _attention_bwd(per_head_on_cpu, residuals, d_out):
+  del per_head_on_cpu  # the backward is batched everywhere
   q, k, v, out, log_sum_exp = residuals
   weights = jnp.exp(_logits(q, k) - log_sum_exp)  # [B, heads, N, N], float32
   d_v = jnp.einsum("bhqk,bhqd->bhkd", weights.astype(v.dtype), d_out)
@@ -76,4 +106,4 @@ def _attention_bwd(residuals, d_out):
   return d_q, d_k, d_v
 
 
-softmax_attention.defvjp(_attention_fwd, _attention_bwd)
+_attention.defvjp(_attention_fwd, _attention_bwd)
