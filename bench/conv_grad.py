@@ -57,13 +57,10 @@ def jax_sides(conv_fn):
   return both, kernel_only
 
 
-def median_time(fn, runs: int) -> tuple[float, list[float]]:
-  times = []
-  for _ in range(runs):
-    start = time.perf_counter()
-    fn()
-    times.append(time.perf_counter() - start)
-  return statistics.median(times), times
+def seconds(fn) -> float:
+  start = time.perf_counter()
+  fn()
+  return time.perf_counter() - start
 
 
 def main() -> int:
@@ -109,7 +106,7 @@ def main() -> int:
       times = {name: [] for name in fns}
       for _ in range(args.runs):  # alternate the sides run by run
         for name, fn in fns.items():
-          times[name].append(median_time(fn, 1)[1][0])
+          times[name].append(seconds(fn))
       medians = {name: statistics.median(t) for name, t in times.items()}
       rows.append(dict(
           what=what, input=[args.batch, size, size, c_in], kernel=[side, side, c_in, c_out],
