@@ -107,15 +107,6 @@ def op_sources(hlo_text: str) -> dict[str, str]:
   return sources
 
 
-def forward_flops(fn, fn_args) -> float:
-  """XLA's FLOP count, traced afresh with the attention batched over heads
-  (XLA counts the body of the CPU forward's loop over heads once)."""
-  from msjax.models import attention
-  with attention.batched_forward():
-    cost = jax.jit(lambda *a: fn.__wrapped__(*a)).lower(*fn_args).compile().cost_analysis() or {}
-  return float(cost.get("flops", 0.0))
-
-
 def classify(text: str, table) -> str:
   for label, pattern in table:
     if re.search(pattern, text, re.IGNORECASE):
@@ -134,6 +125,9 @@ def main() -> int:
   args = parser.parse_args()
 
   fn, fn_args = program(args.program, args.encoder, args.size, args.batch)
+  if args.program != "train":
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from forward import flops as forward_flops  # bench/forward.py: the FLOP count it reports
   compiled = fn.lower(*fn_args).compile()
   sources = op_sources(compiled.as_text())
   holder = list(fn_args)
@@ -175,7 +169,7 @@ def main() -> int:
       by_part=share(parts), by_op_kind=share(kinds),
       top_ops=[dict(op=op, s=round(s, 4), share=round(s / total, 3), source=sources.get(op, ""))
                for op, s in per_op.most_common(args.top)],
-      flops=forward_flops(fn, fn_args) if args.program != "train" else None,
+      flops=forward_flops(fn, *fn_args) if args.program != "train" else None,
       jax=jax.__version__, load_average=os.getloadavg()[0],
   )
   print(json.dumps(result, indent=1))
