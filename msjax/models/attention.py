@@ -8,7 +8,10 @@ the output and the per-query log-sum-exp `[B, heads, N]` and recomputes the
 weights from q and k: one more `q k^T` product per layer, for 2 GB less
 planned memory in a 12-layer chain at batch 2 and no slower on XLA:CPU.
 
-The products are two matmuls with the scale on q and a float32 softmax: on
+The products are two matmuls with the scale on q and a float32 softmax,
+normalized after the second product (one ViT-S layer at 518x518 4-9% faster
+on CPU than normalizing the weights: paired medians of 25 alternating runs,
+batch 1 and 2): on
 XLA:CPU `jax.nn.dot_product_attention` lowered to vmapped reductions that
 took half of the ViT-S forward (bench/xla_profile.py, docs/BENCHMARKS.md).
 On CPU the forward runs them one (image, head) at a time (`lax.map`): XLA fuses
@@ -42,8 +45,10 @@ def _forward_dense(q, k, v):
   peak = jnp.max(logits, axis=-1, keepdims=True)
   unnormalized = jnp.exp(logits - peak)
   total = jnp.sum(unnormalized, axis=-1, keepdims=True)
-  out = jnp.einsum("bhqk,bhkd->bhqd", (unnormalized / total).astype(v.dtype), v)
-  return out, peak + jnp.log(total)
+  # Normalized after the product: N x head_dim divides instead of N x N.
+  out = jnp.einsum("bhqk,bhkd->bhqd", unnormalized.astype(v.dtype), v,
+                   preferred_element_type=jnp.float32)
+  return (out / total).astype(v.dtype), peak + jnp.log(total)
 
 
 def _forward_per_head(q, k, v):
