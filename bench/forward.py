@@ -7,8 +7,10 @@
 Sides: `torch` (DAv2, transformers, eager), `one_head` (msjax's DAv2),
 `metric_solver` (one anchor: encoder + near and far heads), `multi_anchor`
 (all 8 anchors, the encoder once) and `auto` (what the `auto` rule reads: the
-near head for all 8 anchors, the far head for the largest). float32 on the default JAX device and on
-PyTorch's CPU. Each timed run is one forward of a fixed batch (msjax: jitted,
+near head for all 8 anchors, the far head for the largest); `metric_solver_bf16` and
+`auto_bf16` are those two with `matmul_dtype="bfloat16"` (the encoder's Dense
+layers on bfloat16 inputs, float32 accumulation: AMX on CPUs that have it).
+float32 on the default JAX device and on PyTorch's CPU. Each timed run is one forward of a fixed batch (msjax: jitted,
 compiled during warm-up, timed to `block_until_ready`; torch: `no_grad`, eval
 mode). Prints one JSON object with the medians and all times, each side over
 torch, the largest one_head-vs-torch difference, XLA's FLOP count of each
@@ -99,7 +101,8 @@ def main():
   parser.add_argument("--warmup", type=int, default=2)
   parser.add_argument("--no-torch", action="store_true",
                       help="msjax sides only (the resolution and batch sweeps)")
-  parser.add_argument("--sides", default="one_head,metric_solver,multi_anchor,auto",
+  parser.add_argument("--sides", default="one_head,metric_solver,multi_anchor,auto,"
+                                         "metric_solver_bf16,auto_bf16",
                       help="comma-separated msjax sides to time")
   args = parser.parse_args()
 
@@ -111,6 +114,7 @@ def main():
   params = jax.device_put(flax.core.freeze(params))
   solver_params, solver_config = dav2.metric_solver_from_dav2(params, config, anchors=ANCHORS)
   solver = build_model(solver_config)
+  solver_bf16 = build_model(dict(solver_config, matmul_dtype="bfloat16"))
   solver_params = jax.device_put(flax.core.freeze(solver_params))
   near_far = lambda out: (out["near"], out["mask_logit"], out["far"])
   programs = {
@@ -120,6 +124,10 @@ def main():
       "multi_anchor": (jax.jit(lambda p, x: near_far(solver.apply(
           {"params": p}, x, method="multi_anchor"))), solver_params),
       "auto": (jax.jit(lambda p, x: near_far(solver.apply(
+          {"params": p}, x, method="auto_heads"))), solver_params),
+      "metric_solver_bf16": (jax.jit(lambda p, x: near_far(solver_bf16.apply(
+          {"params": p}, x, jnp.full((x.shape[0],), 3, jnp.int32)))), solver_params),
+      "auto_bf16": (jax.jit(lambda p, x: near_far(solver_bf16.apply(
           {"params": p}, x, method="auto_heads"))), solver_params),
   }
 
@@ -194,6 +202,12 @@ def main():
       ref = outputs["torch"]
       result["max_abs_diff_depth_m"] = float(np.abs(np.asarray(outputs["one_head"]) - ref.numpy()).max())
       result["depth_range_m"] = [float(ref.min()), float(ref.max())]
+  # How far bfloat16 matmuls move the outputs (near and far in (0, 1), the mask a logit).
+  result["max_abs_diff_bf16_matmuls"] = {
+      name: dict(zip(("near", "mask_logit", "far"), (
+          float(np.abs(np.asarray(a) - np.asarray(b)).max())
+          for a, b in zip(outputs[name], outputs[name[:-len("_bf16")]]))))
+      for name in outputs if name.endswith("_bf16") and name[:-len("_bf16")] in outputs}
   print(json.dumps(result, indent=1))
 
 

@@ -35,11 +35,11 @@ def _batch(size: int, batch: int) -> dict:
               valid=np.ones((batch, size, size), bool), index=np.arange(batch))
 
 
-def msjax_step(size: int, batch: int, remat: bool = False):
+def msjax_step(size: int, batch: int, remat: bool = False, matmul_dtype: str = "float32"):
   """A zero-argument function that runs one msjax train step to completion."""
   import jax
 
-  train_step, state, global_batch = msjax_program(size, batch, remat)
+  train_step, state, global_batch = msjax_program(size, batch, remat, matmul_dtype)
   holder = {"state": state}
 
   def run():
@@ -49,7 +49,7 @@ def msjax_step(size: int, batch: int, remat: bool = False):
   return run
 
 
-def msjax_program(size: int, batch: int, remat: bool = False):
+def msjax_program(size: int, batch: int, remat: bool = False, matmul_dtype: str = "float32"):
   """(the jitted train step, a train state, a global batch) of msjax's step."""
   import jax
   import ml_collections
@@ -59,7 +59,7 @@ def msjax_program(size: int, batch: int, remat: bool = False):
   from msjax.train import state as state_lib
   from msjax.train import step as step_lib
 
-  model_config = models.model_config("metric_solver", "vits", remat=remat)
+  model_config = models.model_config("metric_solver", "vits", remat=remat, matmul_dtype=matmul_dtype)
   model = models.build_model(model_config)
   optimizer, _ = optimizer_lib.make_optimizer(
       ml_collections.ConfigDict(dict(lr=5e-6, head_lr_multiplier=10.0, weight_decay=0.01)), total_steps=1000)

@@ -69,8 +69,9 @@ def reference(solver, images):
 
 
 @pytest.mark.parametrize("overrides,atol", [
-    (dict(), 0), (dict(dtype="bfloat16"), 0.1), (dict(remat=True), 1e-6),
-    (dict(anchor_dim=8, anchors=(3.0, 30.0, 60.0)), None)], ids=["float32", "bfloat16", "remat", "anchor_dim"])
+    (dict(), 0), (dict(dtype="bfloat16"), 0.1), (dict(matmul_dtype="bfloat16"), 0.02),
+    (dict(remat=True), 1e-6), (dict(anchor_dim=8, anchors=(3.0, 30.0, 60.0)), None)],
+    ids=["float32", "bfloat16", "bfloat16_matmuls", "remat", "anchor_dim"])
 def test_metric_solver_shapes_and_ranges(solver, reference, images, overrides, atol):
   config = tiny_config("metric_solver", **overrides)
   params = leaves_like(config, solver[1])

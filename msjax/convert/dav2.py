@@ -241,6 +241,7 @@ def metric_solver_from_dav2(params_one_head, model_config_one_head,
       "metric_solver", encoder=src["encoder"], head_features=src["head_features"],
       head_out_channels=tuple(src["head_out_channels"]),
       interpolate_offset=src.get("interpolate_offset", 0.1), dtype=src.get("dtype", "float32"),
+      matmul_dtype=src.get("matmul_dtype", "float32"),
       remat=src.get("remat", False), anchors=tuple(float(a) for a in anchors),
       anchor_dim=anchor_dim)
   key = jax.random.key(seed) if isinstance(seed, int) else seed

@@ -12,6 +12,7 @@ import numpy as np
 
 from msjax.models.dpt import HIDDEN_FEATURES
 from msjax.models.layers import normalize_images
+from msjax.models.matmul import MATMUL_DTYPES
 from msjax.models.metric_solver import MetricSolver
 from msjax.models.one_head import OneHead
 from msjax.models.variants import ANCHORS, ENCODERS, HEADS, encoder_spec, model_config, tiny_config
@@ -30,6 +31,10 @@ def build_model(model_config):
   dtype = config.get("dtype", "float32")
   if dtype not in DTYPES:
     raise ValueError(f"model config dtype {dtype!r}: expected one of {tuple(DTYPES)}")
+  matmul_dtype = config.get("matmul_dtype") or "float32"  # absent from older checkpoints
+  if matmul_dtype not in MATMUL_DTYPES:
+    raise ValueError(f"model config matmul_dtype {matmul_dtype!r}: expected one of "
+                     f"{tuple(MATMUL_DTYPES)}")
   common = dict(
       encoder=encoder_spec(config["encoder"]),
       head_features=int(config["head_features"]),
@@ -38,6 +43,7 @@ def build_model(model_config):
       interpolate_offset=float(config.get("interpolate_offset", 0.1)),
       dtype=DTYPES[dtype],
       remat=bool(config.get("remat", False)),
+      matmul_dtype=MATMUL_DTYPES[matmul_dtype],
   )
   if name == "metric_solver":
     anchors = tuple(float(a) for a in config["anchors"])

@@ -37,10 +37,12 @@ class MetricSolver(nn.Module):
   dtype: Any = jnp.float32
   remat: bool = False
   head_hidden_features: int = HIDDEN_FEATURES
+  matmul_dtype: Any = None  # the encoder's Dense layers (msjax/models/matmul.py)
 
   def setup(self):
     self.pretrained = DINOv2(**self.encoder, interpolate_offset=self.interpolate_offset,
-                             dtype=self.dtype, remat=self.remat)
+                             dtype=self.dtype, remat=self.remat,
+                             matmul_dtype=self.matmul_dtype)
     self.anchor_embedding = nn.Embed(len(self.anchors),
                                      self.anchor_dim or self.encoder["width"])
     head = lambda with_mask: DPTHead(self.head_features, tuple(self.head_out_channels),

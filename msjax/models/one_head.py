@@ -26,10 +26,12 @@ class OneHead(nn.Module):
   dtype: Any = jnp.float32
   remat: bool = False
   head_hidden_features: int = HIDDEN_FEATURES
+  matmul_dtype: Any = None  # the encoder's Dense layers (msjax/models/matmul.py)
 
   def setup(self):
     self.pretrained = DINOv2(**self.encoder, interpolate_offset=self.interpolate_offset,
-                             dtype=self.dtype, remat=self.remat)
+                             dtype=self.dtype, remat=self.remat,
+                             matmul_dtype=self.matmul_dtype)
     self.depth_head = DPTHead(self.head_features, tuple(self.head_out_channels),
                               dtype=self.dtype, hidden_features=self.head_hidden_features)
 

@@ -9,6 +9,8 @@ A model config is a dict / ConfigDict:
   head_hidden_features  the last hidden layer's width, at full resolution (32, DAv2's)
   interpolate_offset DINOv2's position-embedding offset (0.1)
   dtype              compute dtype 'float32' | 'bfloat16' (params stay float32)
+  matmul_dtype       'float32' | 'bfloat16': the encoder's Dense layers round their
+                     inputs to it and accumulate in float32 (AMX on CPU; matmul.py)
   remat              rematerialize each ViT block in the backward pass
 metric_solver: anchors (metres), anchor_dim (None: encoder width), k, eps.
 one_head: relative (ReLU output) or max_depth (sigmoid * max_depth).
@@ -49,7 +51,7 @@ def model_config(name: str = "metric_solver", encoder="vits", **overrides):
   if isinstance(encoder, str) and encoder not in ENCODERS:
     raise ValueError(f"encoder {encoder!r}: expected one of {tuple(ENCODERS)} or a dict")
   config = dict(name=name, encoder=encoder, interpolate_offset=0.1,
-                dtype="float32", remat=False)
+                dtype="float32", matmul_dtype="float32", remat=False)
   config.update(HEADS[encoder] if isinstance(encoder, str) else TINY_HEAD)
   if name == "metric_solver":
     config.update(anchors=ANCHORS, anchor_dim=None, k=0.025, eps=1e-6)

@@ -13,7 +13,7 @@ from typing import Any, Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
-from msjax.models import layers
+from msjax.models import layers, matmul
 from msjax.models.attention import softmax_attention
 
 PATCH = 14
@@ -56,43 +56,49 @@ class PatchEmbed(nn.Module):
                    padding="VALID", dtype=self.dtype, name="proj")(images)
 
 
+def dense(features: int, name: str, dtype, matmul_dtype):
+  return nn.Dense(features, dtype=dtype, kernel_init=dense_init,
+                  dot_general=matmul.dot_general(matmul_dtype), name=name)
+
+
 class Attention(nn.Module):
   heads: int
   dtype: Any = jnp.float32
+  matmul_dtype: Any = None  # see msjax/models/matmul.py
 
   @nn.compact
   def __call__(self, x):  # [B, N, D]
     b, n, d = x.shape
-    qkv = nn.Dense(3 * d, dtype=self.dtype, kernel_init=dense_init, name="qkv")(x)
+    qkv = dense(3 * d, "qkv", self.dtype, self.matmul_dtype)(x)
     # The fused qkv's output axis is laid out (3, heads, head_dim), as in torch.
     q, k, v = qkv.reshape(b, n, 3, self.heads, d // self.heads).transpose(2, 0, 3, 1, 4)
     out = softmax_attention(q, k, v).transpose(0, 2, 1, 3)  # [B, N, heads, head_dim]
-    return nn.Dense(d, dtype=self.dtype, kernel_init=dense_init, name="proj")(
-        out.reshape(b, n, d))
+    return dense(d, "proj", self.dtype, self.matmul_dtype)(out.reshape(b, n, d))
 
 
 class Mlp(nn.Module):
   hidden: int
   dtype: Any = jnp.float32
+  matmul_dtype: Any = None
 
   @nn.compact
   def __call__(self, x):
-    h = nn.Dense(self.hidden, dtype=self.dtype, kernel_init=dense_init, name="fc1")(x)
+    h = dense(self.hidden, "fc1", self.dtype, self.matmul_dtype)(x)
     h = nn.gelu(h, approximate=False)  # torch's nn.GELU is exact
-    return nn.Dense(x.shape[-1], dtype=self.dtype, kernel_init=dense_init, name="fc2")(h)
+    return dense(x.shape[-1], "fc2", self.dtype, self.matmul_dtype)(h)
 
 
 class SwiGLU(nn.Module):
   """DINOv2's SwiGLUFFNFused (vitg): w12 holds both halves, gate first."""
   hidden: int
   dtype: Any = jnp.float32
+  matmul_dtype: Any = None
 
   @nn.compact
   def __call__(self, x):
-    h = nn.Dense(2 * self.hidden, dtype=self.dtype, kernel_init=dense_init, name="w12")(x)
+    h = dense(2 * self.hidden, "w12", self.dtype, self.matmul_dtype)(x)
     gate, up = jnp.split(h, 2, axis=-1)
-    return nn.Dense(x.shape[-1], dtype=self.dtype, kernel_init=dense_init, name="w3")(
-        nn.silu(gate) * up)
+    return dense(x.shape[-1], "w3", self.dtype, self.matmul_dtype)(nn.silu(gate) * up)
 
 
 class LayerScale(nn.Module):
@@ -110,17 +116,18 @@ class Block(nn.Module):
   mlp_ratio: float
   ffn: str = "mlp"
   dtype: Any = jnp.float32
+  matmul_dtype: Any = None
 
   @nn.compact
   def __call__(self, x):  # [B, N, D]
     d = x.shape[-1]
     norm = lambda name: nn.LayerNorm(LN_EPS, dtype=self.dtype, name=name)
     x = x + LayerScale(name="ls1")(
-        Attention(self.heads, self.dtype, name="attn")(norm("norm1")(x)))
+        Attention(self.heads, self.dtype, self.matmul_dtype, name="attn")(norm("norm1")(x)))
     if self.ffn == "swiglu":
-      ffn = SwiGLU(swiglu_hidden(d, self.mlp_ratio), self.dtype, name="mlp")
+      ffn = SwiGLU(swiglu_hidden(d, self.mlp_ratio), self.dtype, self.matmul_dtype, name="mlp")
     else:
-      ffn = Mlp(int(d * self.mlp_ratio), self.dtype, name="mlp")
+      ffn = Mlp(int(d * self.mlp_ratio), self.dtype, self.matmul_dtype, name="mlp")
     return x + LayerScale(name="ls2")(ffn(norm("norm2")(x)))
 
 
@@ -140,6 +147,7 @@ class DINOv2(nn.Module):
   interpolate_offset: float = 0.1
   dtype: Any = jnp.float32
   remat: bool = False
+  matmul_dtype: Any = None  # bfloat16: the Dense layers on AMX (msjax/models/matmul.py)
 
   @nn.compact
   def __call__(self, images):
@@ -168,7 +176,8 @@ class DINOv2(nn.Module):
     norm = nn.LayerNorm(LN_EPS, dtype=self.dtype, name="norm")
     outputs = []
     for i in range(self.depth):
-      x = block(self.heads, self.mlp_ratio, self.ffn, self.dtype, name=f"blocks_{i}")(x)
+      x = block(self.heads, self.mlp_ratio, self.ffn, self.dtype, self.matmul_dtype,
+                name=f"blocks_{i}")(x)
       if i in self.taps:
         outputs.append(norm(x)[:, 1:].reshape(b, h, w, d))
     return tuple(outputs)
