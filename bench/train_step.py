@@ -11,7 +11,8 @@ Both are timed in one process, alternating step by step so both see the same
 machine load; the medians are reported. Peak memory (RSS) is measured in a
 separate process per framework, so neither counts the other's buffers.
 
-  python bench/train_step.py [--size 518] [--batch 2] [--rounds 6] [--remat] [--out bench/train_step.json]
+  python bench/train_step.py [--size 518] [--batch 2] [--rounds 6] [--remat]
+                             [--matmul-dtype bfloat16] [--out bench/train_step.json]
 """
 
 from __future__ import annotations
@@ -128,11 +129,16 @@ def peak_rss_mb() -> float:
   raise RuntimeError("/proc/self/status has no VmHWM (peak memory is measured on Linux only)")
 
 
-def measure_memory(framework: str, size: int, batch: int, remat: bool) -> float:
+def msjax_only(framework: str, args) -> dict:
+  return dict(matmul_dtype=args.matmul_dtype) if framework == "msjax" else {}
+
+
+def measure_memory(framework: str, size: int, batch: int, remat: bool, **kwargs) -> float:
   """Peak RSS (MiB) of a fresh process that builds the framework's step and runs it twice."""
   here = os.path.dirname(os.path.abspath(__file__))
   code = (f"import sys; sys.path.insert(0, {here!r}); import train_step as b; "
-          f"run = b.BUILDERS[{framework!r}]({size}, {batch}, {remat}); run(); run(); print(b.peak_rss_mb())")
+          f"run = b.BUILDERS[{framework!r}]({size}, {batch}, {remat}, **{kwargs!r}); run(); run(); "
+          f"print(b.peak_rss_mb())")
   out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
   return float(out.stdout.strip().splitlines()[-1])
 
@@ -143,6 +149,8 @@ def main() -> int:
   parser.add_argument("--batch", type=int, default=2)
   parser.add_argument("--rounds", type=int, default=6, help="timed steps per framework")
   parser.add_argument("--remat", action="store_true", help="msjax: rematerialize each ViT block")
+  parser.add_argument("--matmul-dtype", default="float32", choices=("float32", "bfloat16"),
+                      help="msjax: the encoder's Dense layers on bfloat16 inputs (msjax/models/matmul.py)")
   parser.add_argument("--out", default=None, help="also write the JSON here")
   args = parser.parse_args()
 
@@ -152,7 +160,7 @@ def main() -> int:
   started = time.perf_counter()
   runs, first_step_s = {}, {}
   for name, build in BUILDERS.items():
-    runs[name] = build(args.size, args.batch, args.remat)
+    runs[name] = build(args.size, args.batch, args.remat, **msjax_only(name, args))
     tic = time.perf_counter()
     runs[name]()  # msjax: compilation; torch: allocator warm-up
     first_step_s[name] = time.perf_counter() - tic
@@ -165,7 +173,7 @@ def main() -> int:
       times[name].append(time.perf_counter() - tic)
   result = dict(
       benchmark="train_step", model="metric_solver vits (two DPT heads)", size=args.size, batch=args.batch,
-      rounds=args.rounds, dtype="float32", msjax_remat=args.remat,
+      rounds=args.rounds, dtype="float32", msjax_remat=args.remat, msjax_matmul_dtype=args.matmul_dtype,
       machine=dict(cpu_count=os.cpu_count(), platform=platform.platform(), jax_backend=jax.default_backend()),
       versions=dict(jax=jax.__version__, torch=torch.__version__),
   )
@@ -173,7 +181,8 @@ def main() -> int:
     median = statistics.median(samples)
     result[name] = dict(median_step_s=median, steps_per_s=1 / median, images_per_s=args.batch / median,
                         step_s=samples, first_step_s=first_step_s[name],
-                        peak_rss_mb=measure_memory(name, args.size, args.batch, args.remat))
+                        peak_rss_mb=measure_memory(name, args.size, args.batch, args.remat,
+                                                   **msjax_only(name, args)))
   result["msjax_speedup"] = result["torch"]["median_step_s"] / result["msjax"]["median_step_s"]
   result["wall_s"] = time.perf_counter() - started
   text = json.dumps(result, indent=2)

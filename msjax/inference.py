@@ -219,9 +219,17 @@ class Predictor:
     self._predict = _DEPTH_FUNCTIONS[key]
 
   @classmethod
-  def from_checkpoint(cls, directory: str, **kwargs) -> "Predictor":
-    """A Predictor of a checkpoint directory or a training workdir (its latest checkpoint)."""
+  def from_checkpoint(cls, directory: str, *, matmul_dtype: str | None = None, **kwargs) -> "Predictor":
+    """A Predictor of a checkpoint directory or a training workdir (its latest checkpoint).
+
+    `matmul_dtype` 'bfloat16' runs the encoder's Dense layers on bfloat16
+    inputs (faster on CPUs with AMX; msjax/models/matmul.py), None the
+    checkpoint's own setting.
+    """
     params, model_config = checkpoint.load_model(directory)
+    if matmul_dtype is not None:
+      model_config = model_config.copy_and_resolve_references()
+      model_config.matmul_dtype = matmul_dtype
     name = model_config.get("name")
     if name not in ("metric_solver", "one_head"):
       raise ValueError(f"{directory}: model config name {name!r} is not a depth model of msjax "

@@ -4,6 +4,7 @@ hard fusion and `auto` rule of DESIGN.md written here in NumPy."""
 
 import cv2
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import torch
@@ -182,6 +183,21 @@ def test_from_checkpoint_restores_the_same_predictor(solver, tmp_path):
   in_memory = Predictor(solver["model"], params, solver["config"], input_size=INPUT_SIZE)
   np.testing.assert_array_equal(loaded(solver["image"], anchor=10.0),
                                 in_memory(solver["image"], anchor=10.0))
+
+
+def test_from_checkpoint_can_round_the_encoder_matmuls_to_bfloat16(solver, tmp_path):
+  save_tiny_checkpoint(tmp_path / "model", seed=1)
+  exact = Predictor.from_checkpoint(str(tmp_path / "model"), input_size=INPUT_SIZE)
+  rounded = Predictor.from_checkpoint(str(tmp_path / "model"), input_size=INPUT_SIZE,
+                                      matmul_dtype="bfloat16")
+  assert rounded.model.matmul_dtype == jnp.bfloat16 and exact.model.matmul_dtype is None
+  a, b = exact(solver["image"], anchor=10.0), rounded(solver["image"], anchor=10.0)
+  relative = np.abs(b - a) / a
+  assert 0 < np.median(relative) < 1e-2
+  # Pixels whose mask probability sits at 0.5 may switch between the near and far depth.
+  assert np.mean(relative > 0.05) < 0.01
+  with pytest.raises(ValueError, match="matmul_dtype 'int8'"):
+    Predictor.from_checkpoint(str(tmp_path / "model"), matmul_dtype="int8")
 
 
 def test_one_head_returns_the_head_depth_at_the_image_size(tmp_path):

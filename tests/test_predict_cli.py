@@ -142,3 +142,18 @@ def test_a_missing_or_foreign_checkpoint_is_a_clear_error(tmp_path, model_dir, c
   status, err = predict(capsys, "--checkpoint", model_dir, "--format", "jpg", "--out", str(tmp_path),
                         str(tmp_path / "a.png"))
   assert status == 2 and "--format 'jpg'" in err
+
+
+def test_matmul_dtype_flag_reaches_the_predictor(tmp_path, model_dir, capsys):
+  image = picture(3)
+  Image.fromarray(image).save(tmp_path / "room.png")
+  status, err = predict(capsys, "--checkpoint", model_dir, "--anchor", "10", "--matmul-dtype", "bfloat16",
+                        "--out", str(tmp_path / "out"), str(tmp_path / "room.png"))
+  assert status == 0, err
+  expected = Predictor.from_checkpoint(model_dir, input_size=INPUT_SIZE, matmul_dtype="bfloat16")(
+      image, anchor=10.0)
+  np.testing.assert_array_equal(np.load(tmp_path / "out" / "room.npy"), expected)
+  with pytest.raises(SystemExit) as exit_info:
+    predict(capsys, "--checkpoint", model_dir, "--matmul-dtype", "int8", "--out", str(tmp_path / "out"),
+            str(tmp_path / "room.png"))
+  assert exit_info.value.code == 2 and "--matmul-dtype: invalid choice: 'int8'" in capsys.readouterr().err

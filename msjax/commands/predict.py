@@ -55,6 +55,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="average with the prediction of the mirrored image")
   parser.add_argument("--input-size", type=int, default=None,
                       help="network input side (default: the checkpoint's, else 518)")
+  parser.add_argument("--matmul-dtype", choices=("float32", "bfloat16"), default=None,
+                      help="the encoder's Dense layers on bfloat16 inputs with float32 accumulation: "
+                           "faster on CPUs with AMX (default: the checkpoint's setting)")
 
 
 def expand_inputs(inputs: list[str]) -> tuple[list[tuple[str, str]], list[str]]:
@@ -123,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
   # Imported here so that `--help` and argument errors do not wait for JAX.
   from msjax.inference import Predictor
   try:
-    predictor = Predictor.from_checkpoint(args.checkpoint, input_size=args.input_size)
+    predictor = Predictor.from_checkpoint(args.checkpoint, input_size=args.input_size,
+                                          matmul_dtype=args.matmul_dtype)
     anchor = args.anchor
     predictor.anchor_mode(anchor)
   except Exception as e:  # orbax, JSON and config errors alike: report, do not trace back
