@@ -3,8 +3,9 @@
 On CPUs with AMX (Intel Sapphire Rapids and later) XLA:CPU multiplies on
 the AMX tiles only a bfloat16 dot that accumulates into float32
 (`preferred_element_type=float32`). On this machine a 2048^3 matmul ran at
-~1070 GFLOP/s that way, against ~190 in float32 and ~165 for a bfloat16 dot
-that returns bfloat16, which is what `dtype="bfloat16"` alone gives.
+763 GFLOP/s that way (bench/matmul.py; 1069 in a one-off), against 198 in
+float32 and 175 for a bfloat16 dot that returns bfloat16, which is what
+`dtype="bfloat16"` alone gives.
 XLA:CPU ignores `precision` and the dot algorithm presets (a float32 dot
 gave identical results under every one), so the rounding is explicit here.
 
@@ -12,8 +13,8 @@ With `matmul_dtype="bfloat16"` each Dense layer of the encoder (qkv, proj,
 MLP) rounds both its input and its kernel to bfloat16 and accumulates in
 float32; the activations, LayerNorm, softmax, residuals and the heads stay
 in the model's `dtype`. The attention products and the 3x3 convs are left
-out: measured no faster (the softmax's exp, and XLA:CPU's convolution, do
-not use AMX).
+out, measured no faster: the attention is bound by its softmax's `exp`, and
+XLA:CPU's convolution does not use AMX (docs/BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -45,10 +46,12 @@ def _rounded_matmul_fwd(x, kernel, matmul_dtype):
 
 
 def _rounded_matmul_bwd(matmul_dtype, residuals, d_out):
-  # The gradient products are rounded the same way. Autodiff's own would
-  # multiply a float32 cotangent by a bfloat16 operand into a bfloat16
-  # result, neither on AMX nor accumulated in float32 (measured: errors of
-  # 0.3 where these are 0.01).
+  # The gradient products are rounded the same way, so they run on AMX too.
+  # Autodiff's own transpose multiplies the float32 cotangent by the bfloat16
+  # operand, which XLA:CPU runs as a float32 dot, and rounds the gradient to
+  # bfloat16 after it: as accurate, but forward + gradients of a
+  # [2, 1370, 384] x [384, 1536] layer took 83.5 ms that way, 41.6 ms here
+  # and 95.5 ms in float32 (docs/BENCHMARKS.md).
   x, kernel, (x_dtype, kernel_dtype) = residuals
   d_x = _product(d_out, kernel, matmul_dtype, "...n,kn->...k")
   d_kernel = _product(x.reshape(-1, x.shape[-1]), d_out.reshape(-1, d_out.shape[-1]),
