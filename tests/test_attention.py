@@ -48,3 +48,26 @@ def test_batched_forward_gives_the_same_attention():
   looped_jaxpr = str(jax.make_jaxpr(lambda *a: softmax_attention(*a))(q, k, v))
   assert "scan" in looped_jaxpr and "scan" not in batched_jaxpr
   np.testing.assert_allclose(looped, batched, rtol=1e-6, atol=1e-6)
+
+
+def _planned_gradient_memory(layers: int, batch=1, heads=2, tokens=512, head_dim=32) -> int:
+  """XLA's planned temporaries for the gradient of a chain of attention layers."""
+  def chain(x):
+    for _ in range(layers):
+      q = x.reshape(batch, tokens, heads, head_dim).transpose(0, 2, 1, 3)
+      out = softmax_attention(q, 1.5 * q, 0.5 * q)
+      x = x + jnp.tanh(out.transpose(0, 2, 1, 3).reshape(x.shape))
+    return jnp.sum(x * x)
+  x = jnp.ones((batch, tokens, heads * head_dim))
+  return jax.jit(jax.grad(chain)).lower(x).compile().memory_analysis().temp_size_in_bytes
+
+
+def test_recomputed_weights_are_not_all_live_at_once():
+  """Each layer's recomputed `[B, heads, N, N]` weights live only during its
+  own backward: four more layers add less than two such buffers to the plan.
+  Without the tie to d_out, XLA:CPU computed every layer's `q k^T` during the
+  forward and kept them all (four more layers: +5.3 buffers; 1.08 GB in the
+  ViT-S train step)."""
+  weights_bytes = 1 * 2 * 512 * 512 * 4
+  growth = _planned_gradient_memory(6) - _planned_gradient_memory(2)
+  assert growth < 2 * weights_bytes, growth / weights_bytes

@@ -100,11 +100,19 @@ def _attention_fwd(q, k, v, per_head_on_cpu):
 def _attention_bwd(per_head_on_cpu, residuals, d_out):
   del per_head_on_cpu  # the backward is batched everywhere
   q, k, v, out, log_sum_exp = residuals
+  # Softmax's backward: sum_k weights * d_weights is sum_d out * d_out per query.
+  row = jnp.sum(d_out.astype(jnp.float32) * out.astype(jnp.float32), axis=-1, keepdims=True)
+  # `0 * row` ties the recompute to d_out. Without it XLA:CPU's scheduler
+  # hoists every layer's `q k^T` (it needs only residuals) into the forward
+  # pass and keeps all 12 layers' `[B, heads, N, N]` logits live until their
+  # backward: 1.08 GB at ViT-S 518x518 batch 2 (the live ranges behind
+  # bench/step_memory.py). `lax.optimization_barrier` does not hold: XLA:CPU
+  # expands it before scheduling. XLA keeps `x * 0` for floats (NaN for an
+  # infinite x), and the add fuses into q's scaling.
+  q = q + (0 * row).astype(q.dtype)
   weights = jnp.exp(_logits(q, k) - log_sum_exp)  # [B, heads, N, N], float32
   d_v = jnp.einsum("bhqk,bhqd->bhkd", weights.astype(v.dtype), d_out)
   d_weights = jnp.einsum("bhqd,bhkd->bhqk", d_out, v, preferred_element_type=jnp.float32)
-  # Softmax's backward: sum_k weights * d_weights is sum_d out * d_out per query.
-  row = jnp.sum(d_out.astype(jnp.float32) * out.astype(jnp.float32), axis=-1, keepdims=True)
   d_logits = (weights * (d_weights - row)).astype(q.dtype)
   d_q = _scaled(jnp.einsum("bhqk,bhkd->bhqd", d_logits, k))
   d_k = jnp.einsum("bhqk,bhqd->bhkd", d_logits, _scaled(q))

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 
 from msjax.models import layers, matmul
 from msjax.models.attention import softmax_attention
+from msjax.models.gelu import exact_gelu
 
 PATCH = 14
 LN_EPS = 1e-6
@@ -84,7 +85,7 @@ class Mlp(nn.Module):
   @nn.compact
   def __call__(self, x):
     h = dense(self.hidden, "fc1", self.dtype, self.matmul_dtype)(x)
-    h = nn.gelu(h, approximate=False)  # torch's nn.GELU is exact
+    h = exact_gelu(h)  # torch's nn.GELU is exact
     return dense(x.shape[-1], "fc2", self.dtype, self.matmul_dtype)(h)
 
 
