@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from msjax.models import layers, matmul
 from msjax.models.attention import softmax_attention
 from msjax.models.gelu import exact_gelu
+from msjax.models.layer_norm import LayerNorm
 
 PATCH = 14
 LN_EPS = 1e-6
@@ -122,7 +123,7 @@ class Block(nn.Module):
   @nn.compact
   def __call__(self, x):  # [B, N, D]
     d = x.shape[-1]
-    norm = lambda name: nn.LayerNorm(LN_EPS, dtype=self.dtype, name=name)
+    norm = lambda name: LayerNorm(LN_EPS, dtype=self.dtype, name=name)
     x = x + LayerScale(name="ls1")(
         Attention(self.heads, self.dtype, self.matmul_dtype, name="attn")(norm("norm1")(x)))
     if self.ffn == "swiglu":
@@ -174,7 +175,7 @@ class DINOv2(nn.Module):
     x = x + interpolate_pos_embed(pos_embed, (h, w), self.interpolate_offset).astype(x.dtype)
 
     block = nn.remat(Block) if self.remat else Block
-    norm = nn.LayerNorm(LN_EPS, dtype=self.dtype, name="norm")
+    norm = LayerNorm(LN_EPS, dtype=self.dtype, name="norm")
     outputs = []
     for i in range(self.depth):
       x = block(self.heads, self.mlp_ratio, self.ffn, self.dtype, self.matmul_dtype,

@@ -1,0 +1,81 @@
+"""LayerNorm whose gradient keeps its input and two values per token.
+
+Autodiff of flax's `nn.LayerNorm` saves the normalized tokens besides the
+input: in the ViT-S train step at 518x518, batch 2, two `[B, N, width]`
+buffers per LayerNorm, 0.2 GB of the planned peak over 24 norms (the live
+ranges behind `bench/step_memory.py`). Here the backward recomputes
+`(x - mean) * rstd` from x, the mean and the reciprocal standard deviation,
+fused into the gradient's elementwise work.
+
+Same parameters (`scale`, `bias`) and arithmetic as `flax.linen.LayerNorm`
+with its defaults: float32 statistics, variance as `E[x^2] - E[x]^2` clipped
+at 0.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+def _statistics(x, epsilon):
+  x = x.astype(jnp.float32)
+  mean = jnp.mean(x, axis=-1, keepdims=True)
+  variance = jnp.maximum(jnp.mean(x * x, axis=-1, keepdims=True) - mean * mean, 0.0)
+  return mean, jax.lax.rsqrt(variance + epsilon)
+
+
+def _normalize(x, scale, bias, mean, rstd, dtype):
+  y = (x.astype(jnp.float32) - mean) * rstd * scale.astype(jnp.float32) + bias.astype(jnp.float32)
+  return y.astype(dtype)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def layer_norm(x, scale, bias, epsilon: float, dtype):
+  """`(x - mean) / sqrt(var + epsilon) * scale + bias` over the last axis of
+  x `[..., width]`; scale and bias `[width]`; the result in `dtype`."""
+  return _normalize(x, scale, bias, *_statistics(x, epsilon), dtype)
+
+
+def _forward(x, scale, bias, epsilon, dtype):
+  mean, rstd = _statistics(x, epsilon)
+  return _normalize(x, scale, bias, mean, rstd, dtype), (x, scale, mean, rstd)
+
+
+def _backward(epsilon, dtype, residuals, d_y):
+  del epsilon, dtype
+  x, scale, mean, rstd = residuals
+  d_y = d_y.astype(jnp.float32)
+  # `0 * d_y` ties the recompute to the incoming gradient, so XLA cannot
+  # hoist it into the forward and keep it (XLA keeps `x * 0` for floats).
+  normalized = (x.astype(jnp.float32) + 0 * d_y - mean) * rstd
+  d_normalized = d_y * scale.astype(jnp.float32)
+  # d_x = rstd * (d_n - mean(d_n) - n * mean(d_n * n)) over the normalized axis.
+  d_x = rstd * (d_normalized - jnp.mean(d_normalized, axis=-1, keepdims=True)
+                - normalized * jnp.mean(d_normalized * normalized, axis=-1, keepdims=True))
+  batch_axes = tuple(range(x.ndim - 1))
+  d_scale = jnp.sum(d_y * normalized, axis=batch_axes)
+  d_bias = jnp.sum(d_y, axis=batch_axes)
+  # bias and scale share a dtype.
+  return d_x.astype(x.dtype), d_scale.astype(scale.dtype), d_bias.astype(scale.dtype)
+
+
+layer_norm.defvjp(_forward, _backward)
+
+
+class LayerNorm(nn.Module):
+  """`flax.linen.LayerNorm(epsilon, dtype=dtype)` with `layer_norm`'s gradient."""
+  epsilon: float = 1e-6
+  dtype: Any = None
+
+  @nn.compact
+  def __call__(self, x):
+    width = x.shape[-1]
+    scale = self.param("scale", nn.initializers.ones, (width,), jnp.float32)
+    bias = self.param("bias", nn.initializers.zeros, (width,), jnp.float32)
+    dtype = self.dtype or jnp.result_type(x, jnp.float32)
+    return layer_norm(x, scale, bias, float(self.epsilon), jnp.dtype(dtype))
