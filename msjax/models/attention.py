@@ -30,6 +30,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from msjax.models import recompute
+
 
 def _scaled(q):
   return q * jnp.asarray(q.shape[-1] ** -0.5, q.dtype)  # on q: N x head_dim products, not N x N
@@ -102,14 +104,7 @@ def _attention_bwd(per_head_on_cpu, residuals, d_out):
   q, k, v, out, log_sum_exp = residuals
   # Softmax's backward: sum_k weights * d_weights is sum_d out * d_out per query.
   row = jnp.sum(d_out.astype(jnp.float32) * out.astype(jnp.float32), axis=-1, keepdims=True)
-  # `0 * row` ties the recompute to d_out. Without it XLA:CPU's scheduler
-  # hoists every layer's `q k^T` (it needs only residuals) into the forward
-  # pass and keeps all 12 layers' `[B, heads, N, N]` logits live until their
-  # backward: 1.08 GB at ViT-S 518x518 batch 2 (the live ranges behind
-  # bench/step_memory.py). `lax.optimization_barrier` does not hold: XLA:CPU
-  # expands it before scheduling. XLA keeps `x * 0` for floats (NaN for an
-  # infinite x), and the add fuses into q's scaling.
-  q = q + (0 * row).astype(q.dtype)
+  q = recompute.after(q, d_out)  # else XLA:CPU computes every layer's q k^T in the forward
   weights = jnp.exp(_logits(q, k) - log_sum_exp)  # [B, heads, N, N], float32
   d_v = jnp.einsum("bhqk,bhqd->bhkd", weights.astype(v.dtype), d_out)
   d_weights = jnp.einsum("bhqd,bhkd->bhqk", d_out, v, preferred_element_type=jnp.float32)

@@ -16,6 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from msjax.models import recompute
+
 
 @jax.custom_vjp
 def exact_gelu(x):
@@ -29,10 +31,7 @@ def _forward(x):
 
 
 def _backward(x, d_y):
-  # `0 * d_y` ties the recompute to the incoming gradient: otherwise XLA
-  # merges Phi(x) with the forward's erfc and keeps it until the backward.
-  # XLA keeps `x * 0` for floats (NaN for an infinite x).
-  x = x + 0 * d_y
+  x = recompute.after(x, d_y)  # else XLA merges Phi(x) with the forward's erfc and keeps it
   # d/dx x Phi(x) = Phi(x) + x phi(x), phi the standard normal density.
   cdf = 0.5 * lax.erfc(-x * np.sqrt(0.5).astype(x.dtype))
   density = jnp.exp(-0.5 * x * x) * np.asarray(1 / np.sqrt(2 * np.pi), x.dtype)

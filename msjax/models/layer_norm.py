@@ -50,8 +50,8 @@ def _backward(epsilon, dtype, residuals, d_y):
   del epsilon, dtype
   x, scale, mean, rstd = residuals
   d_y = d_y.astype(jnp.float32)
-  # `0 * d_y` ties the recompute to the incoming gradient, so XLA cannot
-  # hoist it into the forward and keep it (XLA keeps `x * 0` for floats).
+  # Tied to d_y as `recompute.after` does, but elementwise: fused into this
+  # loop, it planned 20 MB less in the ViT-S step than the one-element tie.
   normalized = (x.astype(jnp.float32) + 0 * d_y - mean) * rstd
   d_normalized = d_y * scale.astype(jnp.float32)
   # d_x = rstd * (d_n - mean(d_n) - n * mean(d_n * n)) over the normalized axis.
