@@ -5,9 +5,13 @@ it) and prints `compiled.memory_analysis()` as JSON: temporary buffers,
 arguments (the train state and the batch) and outputs, in GB, with the
 XLA_FLAGS in effect. Nothing runs, so the numbers do not depend on the
 machine's load. It has no PyTorch side: peak RSS of both frameworks is
-measured by bench/train_step.py.
+measured by bench/train_step.py. With `--rss` it also runs the step twice
+and adds the process's peak RSS (VmHWM) after building the state, after
+compiling and after the steps: what the process holds besides the step's
+buffers. Run it without LD_PRELOAD: glibc gives memory back, so VmHWM is
+the step's own peak.
 
-  python bench/step_memory.py [--size 518] [--batch 2] [--remat]
+  python bench/step_memory.py [--size 518] [--batch 2] [--remat] [--rss]
   XLA_FLAGS=--xla_cpu_enable_concurrency_optimized_scheduler=false python bench/step_memory.py
 """
 
@@ -26,6 +30,7 @@ def main(argv=None) -> int:
   parser.add_argument("--size", type=int, default=518)
   parser.add_argument("--batch", type=int, default=2)
   parser.add_argument("--remat", action="store_true", help="rematerialize each ViT block")
+  parser.add_argument("--rss", action="store_true", help="also run the step and report peak RSS by stage")
   args = parser.parse_args(argv)
 
   import jax
@@ -33,14 +38,33 @@ def main(argv=None) -> int:
   import train_step
 
   step, state, batch = train_step.msjax_program(args.size, args.batch, args.remat)
-  analysis = step.lower(state, batch).compile().memory_analysis()
+  rss = {"built_gb": _peak_rss_gb()}
+  compiled = step.lower(state, batch).compile()
+  rss["compiled_gb"] = _peak_rss_gb()
+  analysis = compiled.memory_analysis()
   gb = lambda n: round(n / 1e9, 3)
-  print(json.dumps(dict(
+  result = dict(
       benchmark="step_memory", model="metric_solver vits (two DPT heads)", size=args.size, batch=args.batch,
       remat=args.remat, xla_flags=os.environ.get("XLA_FLAGS", ""), jax=jax.__version__,
       temp_gb=gb(analysis.temp_size_in_bytes), argument_gb=gb(analysis.argument_size_in_bytes),
-      output_gb=gb(analysis.output_size_in_bytes))))
+      output_gb=gb(analysis.output_size_in_bytes))
+  if args.rss:
+    for _ in range(2):
+      state, metrics = compiled(state, batch)
+      jax.block_until_ready(metrics["loss"])
+    rss["stepped_gb"] = _peak_rss_gb()
+    result.update(peak_rss=rss, ld_preload=os.environ.get("LD_PRELOAD", ""))
+  print(json.dumps(result))
   return 0
+
+
+def _peak_rss_gb() -> float:
+  """This process's VmHWM so far, in GB (Linux)."""
+  with open("/proc/self/status") as status:
+    for line in status:
+      if line.startswith("VmHWM:"):
+        return round(int(line.split()[1]) * 1024 / 1e9, 3)
+  raise RuntimeError("/proc/self/status has no VmHWM line")
 
 
 if __name__ == "__main__":

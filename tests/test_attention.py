@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from msjax.models import attention
-from msjax.models.attention import softmax_attention
+from msjax.models.attention import softmax_attention, token_attention
 
 
 def reference(q, k, v):  # [B, heads, N, head_dim]; jax's API is [B, N, heads, head_dim]
@@ -71,3 +71,64 @@ def test_recomputed_weights_are_not_all_live_at_once():
   weights_bytes = 1 * 2 * 512 * 512 * 4
   growth = _planned_gradient_memory(6) - _planned_gradient_memory(2)
   assert growth < 2 * weights_bytes, growth / weights_bytes
+
+
+def _split(qkv, heads):  # [B, N, 3 * width], laid out (3, heads, head_dim) -> 3 x [B, heads, N, head_dim]
+  b, n, three_width = qkv.shape
+  return np.moveaxis(np.asarray(qkv).reshape(b, n, 3, heads, -1), (2, 3), (0, 2))
+
+
+def test_token_attention_value_and_gradient_match_jax():
+  rng = np.random.default_rng(2)
+  b, n, heads, head_dim = 2, 33, 3, 8
+  qkv = jnp.asarray(rng.normal(size=(b, n, 3 * heads * head_dim)) * 2, jnp.float32)
+  d_out = jnp.asarray(rng.normal(size=(b, n, heads * head_dim)), jnp.float32)
+
+  def by_hand(qkv):  # jax's attention on torch's (3, heads, head_dim) layout
+    q, k, v = jnp.moveaxis(qkv.reshape(b, n, 3, heads, head_dim), 2, 0)
+    return jax.nn.dot_product_attention(q, k, v).reshape(b, n, heads * head_dim)
+
+  ours, ours_vjp = jax.vjp(lambda t: token_attention(t, heads), qkv)
+  theirs, theirs_vjp = jax.vjp(by_hand, qkv)
+  np.testing.assert_allclose(ours, theirs, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(jax.jit(ours_vjp)(d_out)[0], theirs_vjp(d_out)[0], rtol=1e-4, atol=1e-4)
+  # The same as the head-major form on the split projections.
+  head_major = softmax_attention(*(jnp.asarray(x) for x in _split(qkv, heads)))
+  np.testing.assert_allclose(ours, head_major.transpose(0, 2, 1, 3).reshape(ours.shape), rtol=1e-6, atol=1e-6)
+
+
+def test_token_attention_keeps_qkv_and_the_output():
+  qkv = jnp.zeros((1, 64, 3 * 2 * 8))
+  residuals = jax.tree.leaves(jax.vjp(lambda t: token_attention(t, 2), qkv)[1])
+  assert sorted(leaf.shape for leaf in residuals) == sorted([(1, 64, 48), (1, 64, 16), (1, 2, 64, 1)])
+
+
+def _planned_block_chain_memory(token_major: bool, layers=4, tokens=512, heads=4, head_dim=32) -> int:
+  """Planned temporaries of the gradient of qkv-projection + attention + proj blocks."""
+  width = heads * head_dim
+
+  def attend(qkv):
+    if token_major:
+      return token_attention(qkv, heads)
+    q, k, v = qkv.reshape(1, tokens, 3, heads, head_dim).transpose(2, 0, 3, 1, 4)
+    return softmax_attention(q, k, v).transpose(0, 2, 1, 3).reshape(1, tokens, width)
+
+  def chain(x, w_qkv, w_proj):
+    for i in range(layers):
+      x = x + attend(x @ w_qkv[i]) @ w_proj[i]
+    return jnp.sum(x * x)
+
+  args = (jnp.ones((1, tokens, width)), jnp.full((layers, width, 3 * width), 0.01),
+          jnp.full((layers, width, width), 0.01))
+  compiled = jax.jit(jax.grad(chain, argnums=(0, 1, 2))).lower(*args).compile()
+  return compiled.memory_analysis().temp_size_in_bytes
+
+
+def test_token_attention_plans_less_memory_than_head_major():
+  """56 against 62 `[tokens, width]` buffers for 4 blocks here; without the
+  tie in its backward, XLA kept the forward's q and k as well, and the two
+  planned the same."""
+  tokens_bytes = 512 * 128 * 4
+  token_major = _planned_block_chain_memory(True)
+  head_major = _planned_block_chain_memory(False)
+  assert token_major <= head_major - 4 * tokens_bytes, (token_major / tokens_bytes, head_major / tokens_bytes)

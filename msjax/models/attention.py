@@ -19,6 +19,11 @@ each head's products and softmax into one kernel, and one head's weights
 (7.5 MB at 1370 tokens) stay nearer the cache than all heads' (the ViT-S
 forward 8-16% faster on CPU, measured in one process against the batched
 form). The backward stays batched: mapped, it was no faster.
+
+The recomputation is tied to the incoming gradient (`recompute.after`): left
+free, XLA:CPU ran every layer's `q k^T` during the forward and kept all 12
+(1.08 GB in the ViT-S train step at batch 2). `token_attention` is the form
+the ViT blocks call, on the fused qkv projection and in its layout.
 """
 
 from __future__ import annotations
@@ -89,6 +94,35 @@ def softmax_attention(q, k, v):
   return _attention(q, k, v, _PER_HEAD_ON_CPU[0])
 
 
+def token_attention(qkv, heads: int):
+  """A ViT block's attention in its own token-major layout: qkv
+  `[B, N, 3 * width]`, the last axis laid out (3, heads, head_dim) as torch's
+  fused qkv projection, -> `[B, N, width]`.
+
+  The same values as `softmax_attention`; its gradient keeps qkv (the
+  projection's output) and the output in this layout (the proj layer's
+  input). With q, k, v split out before the attention, XLA kept the
+  projection and the forward's q and k until the backward: 0.10 GB more
+  planned in the ViT-S train step at 518x518, batch 2.
+  """
+  return _token_attention(qkv, heads, _PER_HEAD_ON_CPU[0])
+
+
+def _split_heads(qkv, heads):  # [B, N, 3 * width] -> 3 x [B, heads, N, head_dim]
+  b, n, three_width = qkv.shape
+  return qkv.reshape(b, n, 3, heads, three_width // (3 * heads)).transpose(2, 0, 3, 1, 4)
+
+
+def _merge_heads(x):  # [..., B, heads, N, head_dim] -> [..., B, N, heads * head_dim]
+  *lead, b, h, n, d = x.shape
+  return jnp.moveaxis(x, -3, -2).reshape(*lead, b, n, h * d)
+
+
+def _unmerge_heads(x, heads):  # the inverse of _merge_heads for one [B, N, width]
+  b, n, width = x.shape
+  return x.reshape(b, n, heads, width // heads).transpose(0, 2, 1, 3)
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
 def _attention(q, k, v, per_head_on_cpu):
   return _forward(q, k, v, per_head_on_cpu)[0]
@@ -101,7 +135,11 @@ def _attention_fwd(q, k, v, per_head_on_cpu):
 
 def _attention_bwd(per_head_on_cpu, residuals, d_out):
   del per_head_on_cpu  # the backward is batched everywhere
-  q, k, v, out, log_sum_exp = residuals
+  return _gradients(*residuals, d_out)
+
+
+def _gradients(q, k, v, out, log_sum_exp, d_out):
+  """(d_q, d_k, d_v) `[B, heads, N, head_dim]`, recomputing the weights."""
   # Softmax's backward: sum_k weights * d_weights is sum_d out * d_out per query.
   row = jnp.sum(d_out.astype(jnp.float32) * out.astype(jnp.float32), axis=-1, keepdims=True)
   q = recompute.after(q, d_out)  # else XLA:CPU computes every layer's q k^T in the forward
@@ -115,3 +153,30 @@ def _attention_bwd(per_head_on_cpu, residuals, d_out):
 
 
 _attention.defvjp(_attention_fwd, _attention_bwd)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2))
+def _token_attention(qkv, heads, per_head_on_cpu):
+  return _token_attention_fwd(qkv, heads, per_head_on_cpu)[0]
+
+
+def _token_attention_fwd(qkv, heads, per_head_on_cpu):
+  out, log_sum_exp = _forward(*_split_heads(qkv, heads), per_head_on_cpu)
+  out = _merge_heads(out)
+  return out, (qkv, out, log_sum_exp)
+
+
+def _token_attention_bwd(heads, per_head_on_cpu, residuals, d_out):
+  del per_head_on_cpu  # the backward is batched everywhere
+  qkv, out, log_sum_exp = residuals
+  # Tied, the split is not the forward's: XLA merged the two and kept the
+  # forward's q and k until the backward, besides qkv.
+  qkv = recompute.after(qkv, d_out)
+  grads = _gradients(*_split_heads(qkv, heads), _unmerge_heads(out, heads), log_sum_exp,
+                     _unmerge_heads(d_out, heads))
+  b, n, three_width = qkv.shape
+  d_qkv = _merge_heads(jnp.stack(grads))  # [3, B, N, width]
+  return (jnp.moveaxis(d_qkv, 0, 2).reshape(b, n, three_width),)
+
+
+_token_attention.defvjp(_token_attention_fwd, _token_attention_bwd)

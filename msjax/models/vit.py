@@ -14,7 +14,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from msjax.models import layers, matmul
-from msjax.models.attention import softmax_attention
+from msjax.models.attention import token_attention
 from msjax.models.gelu import exact_gelu
 from msjax.models.layer_norm import LayerNorm
 
@@ -70,12 +70,10 @@ class Attention(nn.Module):
 
   @nn.compact
   def __call__(self, x):  # [B, N, D]
-    b, n, d = x.shape
-    qkv = dense(3 * d, "qkv", self.dtype, self.matmul_dtype)(x)
+    d = x.shape[-1]
     # The fused qkv's output axis is laid out (3, heads, head_dim), as in torch.
-    q, k, v = qkv.reshape(b, n, 3, self.heads, d // self.heads).transpose(2, 0, 3, 1, 4)
-    out = softmax_attention(q, k, v).transpose(0, 2, 1, 3)  # [B, N, heads, head_dim]
-    return dense(d, "proj", self.dtype, self.matmul_dtype)(out.reshape(b, n, d))
+    qkv = dense(3 * d, "qkv", self.dtype, self.matmul_dtype)(x)
+    return dense(d, "proj", self.dtype, self.matmul_dtype)(token_attention(qkv, self.heads))
 
 
 class Mlp(nn.Module):
