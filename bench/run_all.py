@@ -3,7 +3,8 @@
 
   .venv/bin/python bench/run_all.py [--out bench/results] [--quick]
 
-Runs: the 518x518 batch-1 forward against PyTorch (bench/forward.py), the
+Runs: the 518x518 batch-1 forward against PyTorch (bench/forward.py, float32
+sides), the
 msjax-only sweeps over resolution (392, 518, 728; batch 1) and batch (1, 2, 4;
 518), the per-op profile of the one-anchor forward (bench/xla_profile.py), the
 DPT heads' conv gradients (bench/conv_grad.py), matmul throughput by dtype
@@ -32,7 +33,11 @@ def jobs(quick: bool) -> list[tuple[str, list[str]]]:
            for size in (392, 728)]
   sweep += [(f"forward_518_b{batch}", ["forward.py", "--batch", str(batch), "--no-torch",
                                         "--sides", "metric_solver"]) for batch in (2, 4)]
-  return ([("forward_518_b1", ["forward.py"] + (runs if quick else ["--runs", "7", "--warmup", "2"]))]
+  # The bfloat16-matmul sides (forward.py's default) are left to a run by hand:
+  # with them the forward alone took ~11 of make bench's 15 minutes.
+  float32_sides = ["--sides", "one_head,metric_solver,multi_anchor,auto"]
+  return ([("forward_518_b1", ["forward.py", *float32_sides]
+            + (runs if quick else ["--runs", "7", "--warmup", "2"]))]
           + [(name, args + runs) for name, args in sweep]
           + [("profile_forward_518_b1", ["xla_profile.py", "--program", "forward", "--runs", "2" if quick else "3"]),
              ("conv_grad", ["conv_grad.py", "--runs", "2" if quick else "5"]),

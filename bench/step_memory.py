@@ -38,9 +38,9 @@ def main(argv=None) -> int:
   import train_step
 
   step, state, batch = train_step.msjax_program(args.size, args.batch, args.remat)
-  rss = {"built_gb": _peak_rss_gb()}
+  rss = {"built": _peak_rss_mb()}
   compiled = step.lower(state, batch).compile()
-  rss["compiled_gb"] = _peak_rss_gb()
+  rss["compiled"] = _peak_rss_mb()
   analysis = compiled.memory_analysis()
   gb = lambda n: round(n / 1e9, 3)
   result = dict(
@@ -52,18 +52,18 @@ def main(argv=None) -> int:
     for _ in range(2):
       state, metrics = compiled(state, batch)
       jax.block_until_ready(metrics["loss"])
-    rss["stepped_gb"] = _peak_rss_gb()
-    result.update(peak_rss=rss, ld_preload=os.environ.get("LD_PRELOAD", ""))
+    rss["stepped"] = _peak_rss_mb()
+    result.update(peak_rss_mb=rss, ld_preload=os.environ.get("LD_PRELOAD", ""))
   print(json.dumps(result))
   return 0
 
 
-def _peak_rss_gb() -> float:
-  """This process's VmHWM so far, in GB (Linux)."""
+def _peak_rss_mb() -> float:
+  """This process's VmHWM so far, in MiB (as bench/train_step.py's peak_rss_mb; Linux)."""
   with open("/proc/self/status") as status:
     for line in status:
       if line.startswith("VmHWM:"):
-        return round(int(line.split()[1]) * 1024 / 1e9, 3)
+        return round(int(line.split()[1]) / 1024, 1)
   raise RuntimeError("/proc/self/status has no VmHWM line")
 
 
