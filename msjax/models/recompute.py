@@ -1,8 +1,8 @@
 """Keep a backward pass's recomputation in the backward pass.
 
 A custom gradient that recomputes from its residuals (the attention weights
-from q and k, the GELU's Phi(x), a LayerNorm's normalized tokens, a conv's
-padded input) needs nothing from the incoming gradient to start. XLA:CPU's
+from q and k, the GELU's Phi(x), a LayerNorm's normalized tokens) needs
+nothing from the incoming gradient to start. XLA:CPU's
 scheduler then runs the recomputation early, during the forward, and keeps
 its result live until the backward needs it: in the ViT-S train step at
 518x518, batch 2, that held every layer's `[B, heads, N, N]` logits at once
