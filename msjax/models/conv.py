@@ -98,10 +98,20 @@ def _conv2d_fwd(x, kernel, padding):
   return _conv(x, kernel, padding), (x, kernel)
 
 
+def input_gradient(dy, kernel, padding: Padding):
+  """dx of a stride-1 conv: dy `[B, Ho, Wo, C_out]` convolved with the flipped,
+  transposed kernel. Written out, not taken from autodiff: inside a loop body
+  (msjax/models/output_layers.py) XLA:CPU ran autodiff's form, a reversed
+  kernel with swapped feature dimensions, ~40x slower than this."""
+  kh, kw = kernel.shape[:2]
+  flipped = jnp.flip(kernel, (0, 1)).swapaxes(2, 3)  # [kh, kw, C_out, C_in]
+  (top, bottom), (left, right) = padding
+  return _conv(dy, flipped, ((kh - 1 - top, kh - 1 - bottom), (kw - 1 - left, kw - 1 - right)))
+
+
 def _conv2d_bwd(padding, residuals, dy):
   x, kernel = residuals
-  _, input_vjp = jax.vjp(lambda x_: _conv(x_, kernel, padding), x)
-  (dx,) = input_vjp(dy)
+  dx = input_gradient(dy, kernel, padding)
   xla_gradient = lambda x, dy: jax.vjp(lambda k: _conv(x, k, padding), kernel)[1](dy)[0]
   if x.shape[1] * x.shape[2] < MIN_CHUNKS * _chunk_rows(x.shape[-1]):
     return dx, xla_gradient(x, dy)  # a small map: XLA's is as fast (bench/conv_grad.py)
@@ -123,6 +133,14 @@ def convolve(x, kernel, padding: Padding):
   return conv2d(x, kernel, padding)
 
 
+def _parameters(module: nn.Module, kernel_size, in_channels: int, features: int, use_bias: bool):
+  """nn.Conv's parameters, made in `module`: kernel `[kh, kw, C_in, features]`, bias or None."""
+  kernel = module.param("kernel", nn.initializers.lecun_normal(),
+                        (*kernel_size, in_channels, features), jnp.float32)
+  bias = module.param("bias", nn.initializers.zeros, (features,), jnp.float32) if use_bias else None
+  return kernel, bias
+
+
 class Conv(nn.Module):
   """`nn.Conv(features, kernel_size, padding=...)` with stride 1 and explicit padding."""
   features: int
@@ -133,10 +151,20 @@ class Conv(nn.Module):
 
   @nn.compact
   def __call__(self, x):  # [B, H, W, C_in] -> [B, Ho, Wo, features]
-    kernel = self.param("kernel", nn.initializers.lecun_normal(),
-                        (*self.kernel_size, x.shape[-1], self.features), jnp.float32)
-    bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32) if self.use_bias else None
+    kernel, bias = _parameters(self, self.kernel_size, x.shape[-1], self.features, self.use_bias)
     x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
     padding = tuple(tuple(int(p) for p in side) for side in self.padding)
     y = convolve(x, kernel, padding)
     return y if bias is None else y + bias
+
+
+class ConvWeights(nn.Module):
+  """A `Conv`'s parameters without the convolution, for a caller that
+  convolves them itself (msjax/models/output_layers.py): the same names,
+  shapes and initializers. `__call__(in_channels)` -> (kernel, bias)."""
+  features: int
+  kernel_size: tuple[int, int]
+
+  @nn.compact
+  def __call__(self, in_channels: int):
+    return _parameters(self, self.kernel_size, in_channels, self.features, use_bias=True)
