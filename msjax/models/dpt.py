@@ -13,7 +13,7 @@ from typing import Any, Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
-from msjax.models import conv, layers
+from msjax.models import conv, layers, output_layers
 from msjax.models.vit import PATCH
 
 HIDDEN_FEATURES = 32  # DAv2's head_features_2: width of the last hidden layer
@@ -56,11 +56,13 @@ class ResidualConvUnit(nn.Module):
 
 
 class FeatureFusionBlock(nn.Module):
-  """Adds the (refined) skip feature, refines, upsamples (align_corners=True)."""
+  """Adds the (refined) skip feature, refines, upsamples (align_corners=True)
+  to `size` (default 2x) and applies `out_conv`; with `upsample=False` it
+  stops before the upsample (the last block: msjax/models/output_layers.py)."""
   dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, x, skip=None, size=None):  # [B, h, w, C]
+  def __call__(self, x, skip=None, size=None, upsample=True):  # [B, h, w, C]
     skip_unit = ResidualConvUnit(self.dtype, name="resConfUnit1")
     if skip is not None:
       x = x + skip_unit(skip)
@@ -69,22 +71,29 @@ class FeatureFusionBlock(nn.Module):
       # create it so the parameter tree maps one-to-one onto theirs.
       skip_unit(x)
     x = ResidualConvUnit(self.dtype, name="resConfUnit2")(x)
+    # DAv2 upsamples, then applies the 1x1 out_conv. The two commute (a 1x1
+    # conv is linear per pixel; bilinear weights sum to 1): before the
+    # upsample it costs a quarter, and its kernel gradient keeps the small map.
+    x = conv1x1(x.shape[-1], "out_conv", self.dtype)(x)
+    if not upsample:
+      return x
     size = (2 * x.shape[1], 2 * x.shape[2]) if size is None else size
-    x = layers.resize_bilinear(x, size, align_corners=True)
-    return conv1x1(x.shape[-1], "out_conv", self.dtype)(x)
+    return layers.resize_bilinear(x, size, align_corners=True)
 
 
 class Scratch(nn.Module):
   """DAv2's `scratch`: the fusion path and the output convolutions.
 
-  Returns (last hidden feature `[B, H, W, hidden_features]`, depth logit `[B, H, W, 1]`).
+  `__call__(feats, out_size, extra_outputs=())` -> `[B, H, W, 1 + len(extra_outputs)]`:
+  the depth logit, then one logit per extra 1x1 conv (kernel `[1, 1, hidden_features, 1]`,
+  bias `[1]`) on the last hidden feature (a near head's mask).
   """
   features: int
   dtype: Any = jnp.float32
   hidden_features: int = HIDDEN_FEATURES
 
   @nn.compact
-  def __call__(self, feats, out_size):
+  def __call__(self, feats, out_size, extra_outputs=()):
     f = self.features
     l1, l2, l3, l4 = (conv3x3(f, f"layer{i + 1}_rn", self.dtype, use_bias=False)(x)
                       for i, x in enumerate(feats))
@@ -92,11 +101,19 @@ class Scratch(nn.Module):
     path = fusion(4)(l4, size=l3.shape[1:3])
     path = fusion(3)(path, l3, size=l2.shape[1:3])
     path = fusion(2)(path, l2, size=l1.shape[1:3])
-    path = fusion(1)(path, l1)
-    out = conv3x3(f // 2, "output_conv1", self.dtype)(path)
-    out = layers.resize_bilinear(out, out_size, align_corners=True)
-    hidden = nn.relu(conv3x3(self.hidden_features, "output_conv2_0", self.dtype)(out))
-    return hidden, conv1x1(1, "output_conv2_2", self.dtype)(hidden)
+    path = fusion(1)(path, l1, upsample=False)
+    # refinenet1's 2x upsample, output_conv1 (3x3), the upsample to out_size
+    # and output_conv2 (3x3, ReLU, 1x1): a band of rows at a time (msjax/models/output_layers.py).
+    stages = (output_layers.Stage((2 * path.shape[1], 2 * path.shape[2]), relu=False),
+              output_layers.Stage(out_size, relu=True))
+    convs = [conv.ConvWeights(f // 2, (3, 3), name="output_conv1")(f),
+             conv.ConvWeights(self.hidden_features, (3, 3), name="output_conv2_0")(f // 2)]
+    heads = (conv.ConvWeights(1, (1, 1), name="output_conv2_2")(self.hidden_features), *extra_outputs)
+    out_kernel = jnp.concatenate([kernel[0, 0] for kernel, _ in heads], axis=1)  # [hidden, n]
+    out_bias = jnp.concatenate([bias for _, bias in heads])
+    path, *weights = nn.dtypes.promote_dtype(path, *convs[0], *convs[1], out_kernel, out_bias,
+                                             dtype=self.dtype)
+    return output_layers.output_layers(path, stages, [weights[0:2], weights[2:4]], weights[4:])
 
 
 class DPTHead(nn.Module):
@@ -126,9 +143,10 @@ class DPTHead(nn.Module):
         x = x + shift[:, None, None, :]
       x = conv1x1(c[i], f"projects_{i}", self.dtype)(x)
       pyramid.append(resize_layer(i, c[i], self.dtype)(x))
-    hidden, depth = Scratch(self.features, self.dtype, self.hidden_features, name="scratch")(
-        pyramid, (h * PATCH, w * PATCH))
-    out = {"depth": depth[..., 0]}
+    mask = [conv.ConvWeights(1, (1, 1), name="mask_conv")(self.hidden_features)] if self.with_mask else []
+    logits = Scratch(self.features, self.dtype, self.hidden_features, name="scratch")(
+        pyramid, (h * PATCH, w * PATCH), mask)
+    out = {"depth": logits[..., 0]}
     if self.with_mask:
-      out["mask"] = conv1x1(1, "mask_conv", self.dtype)(hidden)[..., 0]
+      out["mask"] = logits[..., 1]
     return out

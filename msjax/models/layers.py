@@ -42,7 +42,7 @@ def _source_coords(in_size: int, out_size: int, align_corners: bool,
   return scale * (dst + np.float32(0.5)) - np.float32(0.5)
 
 
-def _linear_taps(in_size, out_size, align_corners, scale_factor):
+def linear_taps(in_size, out_size, align_corners, scale_factor):
   """Indices `[out, 2]` and weights `[out, 2]` of 1-D linear interpolation."""
   src = _source_coords(in_size, out_size, align_corners, scale_factor)
   if not align_corners:
@@ -98,7 +98,7 @@ def _transposed_taps(indices: np.ndarray, weights: np.ndarray, in_size: int):
   return t_indices, t_weights
 
 
-def _resample_axis(x, axis: int, indices: np.ndarray, weights: np.ndarray):
+def resample_axis(x, axis: int, indices: np.ndarray, weights: np.ndarray):
   """Resampling along `axis` by a few taps per output pixel, as gathers.
 
   The gradient is the transposed resampling, also as gathers: autodiff of a
@@ -126,8 +126,8 @@ def _resize(x, size, taps_fn, align_corners, scale_factor):
   out_h, out_w = (int(s) for s in size)
   in_h, in_w = x.shape[1], x.shape[2]
   sh, sw = (None, None) if scale_factor is None else scale_factor
-  x = _resample_axis(x, 1, *taps_fn(in_h, out_h, align_corners, sh))
-  return _resample_axis(x, 2, *taps_fn(in_w, out_w, align_corners, sw))
+  x = resample_axis(x, 1, *taps_fn(in_h, out_h, align_corners, sh))
+  return resample_axis(x, 2, *taps_fn(in_w, out_w, align_corners, sw))
 
 
 def resize_bilinear(x, size: Sequence[int], align_corners: bool,
@@ -137,7 +137,7 @@ def resize_bilinear(x, size: Sequence[int], align_corners: bool,
   `scale_factor` (per axis) only changes the coordinate mapping, as in torch
   when `scale_factor=` is passed instead of `size=`; `size` is the output size.
   """
-  return _resize(x, size, _linear_taps, align_corners, scale_factor)
+  return _resize(x, size, linear_taps, align_corners, scale_factor)
 
 
 def resize_bicubic(x, size: Sequence[int], align_corners: bool = False,

@@ -1,0 +1,145 @@
+"""A DPT head's last two resolutions, computed a band of rows at a time.
+
+DAv2's head ends with two upsample-then-conv stages: refinenet1's output is
+upsampled 2x (bilinear, align_corners; `[B, 296, 296, 64]` for a 518x518
+image) and goes through `output_conv1` (3x3, to 32 channels); that is
+upsampled to the image's resolution and goes through `output_conv2` (3x3
+to 32 channels, ReLU, 1x1 to the depth logit) and a near head's 1x1 mask
+conv. Over the whole map each of those tensors is 45-69 MB at batch 2, and
+the train step held ~8 at each resolution at once: both heads at the start
+of their backward (the live ranges behind bench/step_memory.py).
+
+Here the output is computed a band of rows at a time. A band reads only the
+rows of the input that its rows, and each conv's one-row halo, interpolate
+from. Under a gradient only the input and the weights are saved: the
+backward recomputes each band and differentiates it before it goes on to
+the next, so at most one band's tensors are live, and inference holds no
+more either. The recomputation sits in a loop body, where XLA's scheduler
+cannot move it into the forward (msjax/models/recompute.py).
+
+A band's row interpolation is a matmul with its rows of the `[H, h]`
+interpolation matrix, whose zero rows above and below the image are the
+next conv's zero padding; its column interpolation is layers.resample_axis.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from msjax.models import conv, layers
+
+# One band of the full-resolution map, per image: ~60 rows at 518 (C = 32),
+# enough rows for the chunked kernel gradient at both resolutions (conv.MIN_CHUNKS).
+BAND_BYTES = 4 * 1024 * 1024
+
+
+class Stage(NamedTuple):
+  """Upsample (bilinear, align_corners) to `size`, a 3x3 conv (padding 1), ReLU if `relu`."""
+  size: tuple[int, int]
+  relu: bool
+
+
+class Windows(NamedTuple):
+  """Per band k, `interpolation[k]` `[rows + 2, span]` maps the input rows
+  `starts[k] .. starts[k] + span` onto the conv's input rows
+  `out_starts[k] - 1 .. out_starts[k] + rows` (zero outside the image)."""
+  interpolation: np.ndarray  # [bands, rows + 2, span] float32
+  starts: np.ndarray  # [bands] int32
+
+
+def interpolation_windows(in_rows: int, out_rows: int, out_starts: np.ndarray, rows: int) -> Windows:
+  """The row windows of one stage, for bands of `rows` conv output rows from `out_starts`."""
+  indices, weights = layers.linear_taps(in_rows, out_rows, True, None)
+  # Row i + 1 holds upsampled row i: row 0 and the rows past the image are
+  # the conv's zero padding (and the last band's rows past the image, cut off).
+  matrix = np.zeros((max(out_rows, int(out_starts[-1]) + rows) + 2, in_rows), np.float32)
+  np.add.at(matrix, (1 + np.arange(out_rows)[:, None], indices), weights)
+  windows = [matrix[s:s + rows + 2] for s in out_starts]
+  read = [np.flatnonzero(window.any(0)) for window in windows]
+  span = max(r[-1] - r[0] + 1 for r in read)
+  starts = np.array([min(r[0], in_rows - span) for r in read], np.int32)
+  return Windows(np.stack([w[:, s:s + span] for w, s in zip(windows, starts)]), starts)
+
+
+def plan(in_rows: int, stages: Sequence[Stage], row_bytes: int, band_bytes: int = BAND_BYTES):
+  """Bands of about `band_bytes` of the last stage (`row_bytes` per upsampled
+  row of one image): (rows per band, one Windows per stage, first to last)."""
+  out_rows = stages[-1].size[0]
+  count = int(np.clip(-(-out_rows * row_bytes // band_bytes), 1, out_rows))
+  rows = -(-out_rows // count)
+  out_starts = np.arange(-(-out_rows // rows), dtype=np.int32) * rows
+  sizes = [in_rows] + [s.size[0] for s in stages]
+  windows, band_rows = [], rows
+  for k in reversed(range(len(stages))):  # each stage's input rows are the previous stage's output
+    w = interpolation_windows(sizes[k], sizes[k + 1], out_starts, band_rows)
+    windows.insert(0, w)
+    out_starts, band_rows = w.starts, w.interpolation.shape[-1]
+  return rows, windows
+
+
+def _band(x_rows, interpolations, weights, stages, column_taps):
+  """One band: the input's rows `[B, span, w, C]` -> `[B, rows, W, n]`."""
+  *convs, (out_kernel, out_bias) = weights
+  for stage, interpolation, (kernel, bias), taps in zip(stages, interpolations, convs, column_taps):
+    x_rows = jnp.einsum("rs,bswc->brwc", interpolation.astype(x_rows.dtype), x_rows)
+    x_rows = layers.resample_axis(x_rows, 2, *taps)  # [B, rows + 2, W, C]: the halo pads the rows
+    x_rows = conv.conv2d(x_rows, kernel, ((0, 0), (1, 1))) + bias
+    if stage.relu:
+      x_rows = nn.relu(x_rows)
+  return jnp.einsum("brwc,cn->brwn", x_rows, out_kernel) + out_bias
+
+
+def output_layers(x, stages: Sequence[Stage], convs, outputs, band_bytes: int = BAND_BYTES):
+  """x `[B, h, w, C]` -> `[B, H, W, n]`, (H, W) the last stage's size: each
+  stage with its conv in `convs` (kernel `[3, 3, C_in, C_out]`, bias
+  `[C_out]`), then a 1x1 conv with `outputs` = (kernel `[C_last, n]`, bias `[n]`)."""
+  stages = tuple(Stage(tuple(int(s) for s in st.size), bool(st.relu)) for st in stages)
+  b, in_h, in_w, _ = x.shape
+  out_h, out_w = stages[-1].size
+  n = outputs[0].shape[-1]
+  rows, windows = plan(in_h, stages, out_w * convs[-1][0].shape[2] * x.dtype.itemsize, band_bytes)
+  widths = [in_w] + [s.size[1] for s in stages]
+  column_taps = [layers.linear_taps(widths[k], widths[k + 1], True, None) for k in range(len(stages))]
+  interpolations = tuple(jnp.asarray(w.interpolation) for w in windows)
+  starts, span = jnp.asarray(windows[0].starts), windows[0].interpolation.shape[-1]
+  rows_of = lambda a, start: lax.dynamic_slice_in_dim(a, start, span, axis=1)
+  band = lambda x_rows, interpolation_k, weights: _band(x_rows, interpolation_k, weights, stages, column_taps)
+
+  @jax.custom_vjp
+  def banded(x, weights):
+    per_band = lax.map(lambda k: band(rows_of(x, k[0]), k[1], weights), (starts, interpolations))
+    per_band = jnp.moveaxis(per_band, 0, 1)  # [B, bands, rows, W, n]
+    return per_band.reshape(b, -1, out_w, n)[:, :out_h]
+
+  def forward(x, weights):
+    return banded(x, weights), (x, weights)
+
+  def backward(residuals, d_out):
+    x, weights = residuals
+    d_out = jnp.pad(d_out, ((0, 0), (0, len(windows[0].starts) * rows - out_h), (0, 0), (0, 0)))
+    d_out = jnp.moveaxis(d_out.reshape(b, -1, rows, out_w, n), 1, 0)  # [bands, B, rows, W, n]
+
+    def add_band(totals, band_inputs):  # float32 sums: most input rows are read by two bands
+      d_x, d_weights = totals
+      start, interpolation_k, d_out_k = band_inputs
+      _, band_vjp = jax.vjp(lambda r, w: band(r, interpolation_k, w), rows_of(x, start), weights)
+      d_rows, d_weights_k = band_vjp(d_out_k)
+      d_x = lax.dynamic_update_slice_in_dim(d_x, rows_of(d_x, start) + d_rows.astype(jnp.float32),
+                                            start, axis=1)
+      return (d_x, jax.tree.map(lambda t, d: t + d.astype(jnp.float32), d_weights, d_weights_k)), None
+
+    zeros = lambda a: jnp.zeros(a.shape, jnp.float32)
+    (d_x, d_weights), _ = lax.scan(add_band, (zeros(x), jax.tree.map(zeros, weights)),
+                                   (starts, interpolations, d_out))
+    cast = lambda d, a: d.astype(a.dtype)
+    return cast(d_x, x), jax.tree.map(cast, d_weights, weights)
+
+  banded.defvjp(forward, backward)
+  weights = (*(tuple(c) for c in convs), tuple(outputs))
+  return banded(x, weights)

@@ -1,0 +1,148 @@
+"""msjax.models.output_layers: the banded upsample-and-conv stages against a
+float64 NumPy reference, their gradients against autodiff of the whole-map
+computation, and the memory the banding saves."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import lax
+
+from msjax.models import layers, output_layers
+from msjax.models.output_layers import Stage
+
+
+def numpy_upsample(x, size):
+  """Bilinear, align_corners=True, float64: out[i] = x[i * (h - 1) / (H - 1)], interpolated."""
+  for axis, out in ((1, size[0]), (2, size[1])):
+    n = x.shape[axis]
+    src = np.arange(out) * ((n - 1) / (out - 1) if out > 1 else 0.0)
+    i0 = np.minimum(np.floor(src).astype(int), n - 1)
+    i1 = np.minimum(i0 + 1, n - 1)
+    t = (src - i0).reshape([-1 if a == axis else 1 for a in range(x.ndim)])
+    x = np.take(x, i0, axis) * (1 - t) + np.take(x, i1, axis) * t
+  return x
+
+
+def numpy_conv3x3(x, kernel, bias):
+  xp = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+  h, w = x.shape[1:3]
+  return sum(np.einsum("bhwc,cd->bhwd", xp[:, i:i + h, j:j + w], kernel[i, j])
+             for i in range(3) for j in range(3)) + bias
+
+
+def numpy_reference(x, stages, convs, outputs):
+  x = np.asarray(x, np.float64)
+  for stage, (kernel, bias) in zip(stages, convs):
+    x = numpy_conv3x3(numpy_upsample(x, stage.size), np.asarray(kernel, np.float64), np.asarray(bias, np.float64))
+    if stage.relu:
+      x = np.maximum(x, 0)
+  return np.einsum("bhwc,cn->bhwn", x, np.asarray(outputs[0], np.float64)) + np.asarray(outputs[1], np.float64)
+
+
+def whole_map(x, stages, convs, outputs):
+  """The same computation over the whole map, with autodiff's gradients."""
+  for stage, (kernel, bias) in zip(stages, convs):
+    x = layers.resize_bilinear(x, stage.size, align_corners=True)
+    x = lax.conv_general_dilated(x, kernel, (1, 1), ((1, 1), (1, 1)),
+                                 dimension_numbers=("NHWC", "HWIO", "NHWC")) + bias
+    if stage.relu:
+      x = jax.nn.relu(x)
+  return jnp.einsum("bhwc,cn->bhwn", x, outputs[0]) + outputs[1]
+
+
+def make_weights(rng, channels, n):
+  convs = [(jnp.asarray(rng.normal(size=(3, 3, a, b)) / np.sqrt(9 * a), jnp.float32),
+            jnp.asarray(rng.normal(size=(b,)) * 0.1, jnp.float32)) for a, b in zip(channels, channels[1:])]
+  outputs = (jnp.asarray(rng.normal(size=(channels[-1], n)), jnp.float32),
+             jnp.asarray(rng.normal(size=(n,)), jnp.float32))
+  return convs, outputs
+
+
+# (x shape, stages, channels per stage, outputs); the DPT head's pattern: two stages, ReLU in the last.
+CASES = [
+    ((2, 5, 6, 4), (Stage((10, 12), False), Stage((29, 31), True)), (4, 3, 5), 2),
+    ((1, 7, 4, 3), (Stage((13, 9), True),), (3, 4), 1),
+    ((2, 3, 3, 2), (Stage((6, 6), False), Stage((11, 14), True)), (2, 2, 3), 1),
+]
+# Bytes per band: one row per band, a few bands of uneven split, and the whole map in one band.
+BAND_BYTES = (1, 700, 1 << 30)
+
+
+@pytest.mark.parametrize("band_bytes", BAND_BYTES)
+@pytest.mark.parametrize("shape,stages,channels,n", CASES)
+def test_values_match_numpy(shape, stages, channels, n, band_bytes):
+  rng = np.random.default_rng(0)
+  x = jnp.asarray(rng.normal(size=shape), jnp.float32)
+  convs, outputs = make_weights(rng, channels, n)
+  got = jax.jit(lambda x: output_layers.output_layers(x, stages, convs, outputs, band_bytes))(x)
+  ref = numpy_reference(x, stages, convs, outputs)
+  assert got.shape == ref.shape
+  np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("band_bytes", BAND_BYTES[:2])
+@pytest.mark.parametrize("shape,stages,channels,n", CASES)
+def test_gradients_match_autodiff_of_the_whole_map(shape, stages, channels, n, band_bytes):
+  rng = np.random.default_rng(1)
+  x = jnp.asarray(rng.normal(size=shape), jnp.float32)
+  convs, outputs = make_weights(rng, channels, n)
+  d_out = jnp.asarray(rng.normal(size=shape[:1] + stages[-1].size + (n,)), jnp.float32)
+  banded = lambda x, c, o: output_layers.output_layers(x, stages, c, o, band_bytes)
+  ours = jax.jit(lambda *a: jax.vjp(banded, *a)[1](d_out))(x, convs, outputs)
+  theirs = jax.vjp(lambda x, c, o: whole_map(x, stages, c, o), x, convs, outputs)[1](d_out)
+  for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs)):
+    assert a.shape == b.shape and a.dtype == b.dtype
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
+
+
+def test_band_windows_cover_each_row_once():
+  """Each band's interpolation rows sum to 1 inside the image and 0 in the halo outside it."""
+  rows, windows = output_layers.plan(37, (Stage((74, 74), False), Stage((518, 518), True)),
+                                     row_bytes=518 * 32 * 4)
+  assert 518 / rows >= 4  # a 518x518 output comes in several bands at the default size
+  first, last = windows
+  checks = [(last, np.arange(len(last.starts)) * rows, rows, 518, 74),  # the conv rows of each band
+            (first, last.starts, last.interpolation.shape[-1], 74, 37)]  # the rows the last stage reads
+  for w, out_starts, band_rows, out_rows, in_rows in checks:
+    for k, start in enumerate(out_starts):
+      conv_rows = np.arange(start - 1, start + band_rows + 1)
+      inside = (conv_rows >= 0) & (conv_rows < out_rows)
+      np.testing.assert_allclose(w.interpolation[k].sum(1), inside.astype(np.float32), atol=1e-6)
+      assert 0 <= w.starts[k] and w.starts[k] + w.interpolation.shape[-1] <= in_rows
+
+
+def test_bfloat16_follows_float32():
+  rng = np.random.default_rng(2)
+  shape, stages, channels, n = CASES[0]
+  x = jnp.asarray(rng.normal(size=shape), jnp.float32)
+  convs, outputs = make_weights(rng, channels, n)
+  bf16 = lambda t: jax.tree.map(lambda a: a.astype(jnp.bfloat16), t)
+  f = lambda x, c, o: output_layers.output_layers(x, stages, c, o, 700)
+  ref = f(x, convs, outputs)
+  got, vjp = jax.vjp(f, *bf16((x, convs, outputs)))
+  assert got.dtype == jnp.bfloat16
+  np.testing.assert_allclose(np.asarray(got, np.float32), ref, atol=0.05 * float(jnp.max(jnp.abs(ref))))
+  grads = vjp(jnp.ones_like(got))
+  assert all(g.dtype == jnp.bfloat16 for g in jax.tree.leaves(grads))
+
+
+def test_banding_bounds_the_planned_memory_of_the_gradient():
+  """The whole map's gradient keeps several full-resolution tensors; the banded one a few bands'."""
+  rng = np.random.default_rng(3)
+  stages = (Stage((48, 48), False), Stage((96, 96), True))
+  x = jnp.asarray(rng.normal(size=(2, 24, 24, 16)), jnp.float32)
+  convs, outputs = make_weights(rng, (16, 16, 16), 2)
+  full_map = 2 * 96 * 96 * 16 * 4  # one [B, H, W, C] float32 tensor
+
+  def temp_bytes(f):
+    loss = lambda x, c, o: jnp.sum(f(x, c, o) ** 2)
+    compiled = jax.jit(jax.grad(loss, argnums=(0, 1, 2))).lower(x, convs, outputs).compile()
+    return compiled.memory_analysis().temp_size_in_bytes
+
+  banded = temp_bytes(lambda x, c, o: output_layers.output_layers(x, stages, c, o, 96 * 16 * 4 * 12))
+  one_band = temp_bytes(lambda x, c, o: output_layers.output_layers(x, stages, c, o, 1 << 30))
+  whole = temp_bytes(lambda x, c, o: whole_map(x, stages, c, o))
+  assert whole > 3 * full_map and one_band > 2 * full_map
+  # Less than one full-resolution tensor: what is left is the band's, the input's and the output's.
+  assert banded < full_map and banded < one_band / 4, (banded, one_band, whole)
