@@ -77,3 +77,22 @@ def test_conv_module_is_a_drop_in_for_flax_conv():
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(flax_params)):
       np.testing.assert_array_equal(a, b)  # same names, shapes and initializers
     np.testing.assert_allclose(ours.apply(params, x), flax_conv.apply(params, x), rtol=1e-6, atol=1e-6)
+
+
+def _planned_chain_gradient_memory(layers, side=256, channels=8) -> int:
+  def chain(x, kernels):
+    for i in range(layers):
+      x = jax.nn.relu(conv.conv2d(x, kernels[i], ((1, 1), (1, 1))))
+    return jnp.sum(x * x)
+  args = (jnp.ones((1, side, side, channels)), jnp.full((layers, 3, 3, channels, channels), 0.01))
+  return jax.jit(jax.grad(chain, argnums=(0, 1))).lower(*args).compile().memory_analysis().temp_size_in_bytes
+
+
+def test_kernel_gradient_pads_x_in_the_backward():
+  """Each layer keeps its input (one map); the kernel gradient's padded,
+  flattened copy of it must wait for the backward. Untied from dy, XLA made
+  every layer's copy during the forward: 4 more layers planned 8.5 more maps."""
+  assert 256 * 256 >= conv.MIN_CHUNKS * conv._chunk_rows(8)  # the chunked kernel gradient
+  one_map = 256 * 256 * 8 * 4
+  added = _planned_chain_gradient_memory(8) - _planned_chain_gradient_memory(4)
+  assert added < 5.5 * one_map, added / one_map

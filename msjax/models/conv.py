@@ -38,6 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from msjax.models import recompute
+
 CHUNK_BYTES = 512 * 1024  # one chunk of x per kernel-gradient step: fits in L2 with its dy
 MIN_CHUNKS = 4  # smaller maps (per image) keep XLA's kernel gradient
 Padding = tuple[tuple[int, int], tuple[int, int]]
@@ -116,8 +118,10 @@ def _conv2d_bwd(padding, residuals, dy):
   if x.shape[1] * x.shape[2] < MIN_CHUNKS * _chunk_rows(x.shape[-1]):
     return dx, xla_gradient(x, dy)  # a small map: XLA's is as fast (bench/conv_grad.py)
   # Only XLA:CPU's kernel gradient is slow; GPUs and TPUs keep their own.
+  # x tied to dy: else XLA pads and flattens x during the forward and keeps
+  # that copy beside x until the backward (msjax/models/recompute.py).
   dk = lax.platform_dependent(
-      x, dy, cpu=lambda x, dy: kernel_gradient(x, dy, kernel.shape, padding).astype(kernel.dtype),
+      x, dy, cpu=lambda x, dy: kernel_gradient(recompute.after(x, dy), dy, kernel.shape, padding).astype(kernel.dtype),
       default=xla_gradient)
   return dx, dk
 
