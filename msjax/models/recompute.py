@@ -1,7 +1,8 @@
 """Keep a backward pass's recomputation in the backward pass.
 
 A custom gradient that recomputes from its residuals (the attention weights
-from q and k, the GELU's Phi(x), a LayerNorm's normalized tokens) needs
+from q and k, the GELU's Phi(x) and, before fc2, its output, a LayerNorm's
+normalized tokens, a conv's padded input for its kernel gradient) needs
 nothing from the incoming gradient to start. XLA:CPU's
 scheduler then runs the recomputation early, during the forward, and keeps
 its result live until the backward needs it: in the ViT-S train step at

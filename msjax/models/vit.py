@@ -15,7 +15,7 @@ import jax.numpy as jnp
 
 from msjax.models import layers, matmul
 from msjax.models.attention import token_attention
-from msjax.models.gelu import exact_gelu
+from msjax.models.gelu import gelu_dense
 from msjax.models.layer_norm import LayerNorm
 
 PATCH = 14
@@ -84,8 +84,23 @@ class Mlp(nn.Module):
   @nn.compact
   def __call__(self, x):
     h = dense(self.hidden, "fc1", self.dtype, self.matmul_dtype)(x)
-    h = exact_gelu(h)  # torch's nn.GELU is exact
-    return dense(x.shape[-1], "fc2", self.dtype, self.matmul_dtype)(h)
+    # torch's nn.GELU is exact; fused with fc2, so that the gradient keeps h only.
+    return GeluDense(x.shape[-1], self.dtype, self.matmul_dtype, name="fc2")(h)
+
+
+class GeluDense(nn.Module):
+  """`nn.Dense(features)(exact_gelu(h))` with nn.Dense's parameters, the
+  gradient of msjax.models.gelu.gelu_dense."""
+  features: int
+  dtype: Any = jnp.float32
+  matmul_dtype: Any = None
+
+  @nn.compact
+  def __call__(self, h):  # [..., k] -> [..., features]
+    kernel = self.param("kernel", dense_init, (h.shape[-1], self.features), jnp.float32)
+    bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+    h, kernel, bias = nn.dtypes.promote_dtype(h, kernel, bias, dtype=self.dtype)
+    return gelu_dense(h, kernel, bias, matmul.dot_general(self.matmul_dtype))
 
 
 class SwiGLU(nn.Module):
