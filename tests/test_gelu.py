@@ -7,8 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from msjax.models import matmul
-from msjax.models.gelu import exact_gelu, gelu_dense
+from msjax.models.gelu import exact_gelu
 
 
 def _standard_normal_cdf(x):
@@ -50,10 +49,9 @@ def test_gradient_under_jit_and_in_bfloat16():
 
 
 def _planned_mlp_gradient_memory(gelu, layers=4, tokens=512, width=128) -> int:
-  def chain(x, w1, w2):  # gelu None: gelu_dense, the GELU fused with the second matmul
+  def chain(x, w1, w2):
     for i in range(layers):
-      h = x @ w1[i]
-      x = x + (gelu(h) @ w2[i] if gelu else gelu_dense(h, w2[i], jnp.zeros(width)))
+      x = x + gelu(x @ w1[i]) @ w2[i]
     return jnp.sum(x * x)
   args = (jnp.ones((tokens, width)), jnp.full((layers, width, 4 * width), 0.01),
           jnp.full((layers, 4 * width, width), 0.01))
@@ -71,40 +69,3 @@ def test_gradient_plans_less_memory_than_autodiff():
   ours = _planned_mlp_gradient_memory(exact_gelu)
   assert ours <= autodiff - 1.5 * 4 * hidden_bytes, (ours / hidden_bytes, autodiff / hidden_bytes)
 
-
-def test_gelu_dense_matches_numpy_and_autodiff():
-  rng = np.random.default_rng(2)
-  h = rng.normal(size=(2, 7, 12)).astype(np.float32) * 2
-  kernel, bias = rng.normal(size=(12, 5)).astype(np.float32), rng.normal(size=(5,)).astype(np.float32)
-  d_y = jnp.asarray(rng.normal(size=(2, 7, 5)), jnp.float32)
-  ours, ours_vjp = jax.vjp(gelu_dense, jnp.asarray(h), jnp.asarray(kernel), jnp.asarray(bias))
-  h64 = h.astype(np.float64)
-  np.testing.assert_allclose(ours, (h64 * _standard_normal_cdf(h64)) @ kernel + bias, rtol=1e-5, atol=1e-5)
-  unfused = lambda h, k, b: jax.nn.gelu(h, approximate=False) @ k + b
-  theirs_vjp = jax.vjp(unfused, jnp.asarray(h), jnp.asarray(kernel), jnp.asarray(bias))[1]
-  for a, b in zip(jax.jit(ours_vjp)(d_y), theirs_vjp(d_y)):
-    assert a.shape == b.shape and a.dtype == b.dtype
-    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
-
-
-def test_gelu_dense_with_rounded_matmuls_matches_the_unfused_layers():
-  rng = np.random.default_rng(3)
-  h = jnp.asarray(rng.normal(size=(9, 16)), jnp.float32)
-  kernel, bias = jnp.asarray(rng.normal(size=(16, 8)), jnp.float32), jnp.asarray(rng.normal(size=(8,)), jnp.float32)
-  dot = matmul.dot_general(jnp.bfloat16)
-  fused = lambda h, k, b: gelu_dense(h, k, b, dot)
-  unfused = lambda h, k, b: dot(exact_gelu(h), k, (((1,), (0,)), ((), ()))) + b
-  d_y = jnp.asarray(rng.normal(size=(9, 8)), jnp.float32)
-  ours, ours_vjp = jax.vjp(fused, h, kernel, bias)
-  theirs, theirs_vjp = jax.vjp(unfused, h, kernel, bias)
-  np.testing.assert_array_equal(ours, theirs)
-  for a, b in zip(ours_vjp(d_y), theirs_vjp(d_y)):
-    np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
-
-
-def test_gelu_dense_gradient_keeps_one_hidden_buffer_per_layer():
-  """exact_gelu then a matmul keeps h and the GELU's output per layer; gelu_dense keeps h."""
-  hidden_bytes = 512 * 4 * 128 * 4
-  unfused = _planned_mlp_gradient_memory(exact_gelu)
-  fused = _planned_mlp_gradient_memory(None)
-  assert fused <= unfused - 2.5 * hidden_bytes, (fused / hidden_bytes, unfused / hidden_bytes)

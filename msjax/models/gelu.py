@@ -6,14 +6,11 @@ per MLP for the erfc and its derivative: 0.4 GB of the planned peak in the
 ViT-S train step at 518x518, batch 2 (the live ranges behind
 `bench/step_memory.py`). Here the backward recomputes `Phi(x)` and `phi(x)`
 from x, elementwise and fused into the product with the incoming gradient,
-and only x is saved. `gelu_dense` goes one step further for the MLP: fused
-with fc2, whose kernel gradient needs the GELU's output, it recomputes that
-too (0.2 GB less planned in the same step).
+and only x is saved. In the ViT's MLP, fc2 recomputes the GELU's output
+too (msjax/models/scaled_dense.py).
 """
 
 from __future__ import annotations
-
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -44,33 +41,3 @@ def _backward(x, d_y):
 
 exact_gelu.defvjp(_forward, _backward)
 
-
-def _dense(dot_general, a, kernel):
-  return dot_general(a, kernel, (((a.ndim - 1,), (0,)), ((), ())))
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
-def gelu_dense(h, kernel, bias, dot_general=lax.dot_general):
-  """`exact_gelu(h) @ kernel + bias` (an MLP's GELU and fc2): h `[..., k]`,
-  kernel `[k, n]`, bias `[n]` -> `[..., n]`, the product by `dot_general`
-  (msjax/models/matmul.py's for rounded matmuls). Its gradient keeps h and
-  recomputes the GELU for fc2's kernel gradient: autodiff keeps both h and
-  the GELU's output, `[tokens, 4 * width]` each."""
-  return _dense(dot_general, exact_gelu(h), kernel) + bias
-
-
-def _gelu_dense_forward(h, kernel, bias, dot_general):
-  return gelu_dense(h, kernel, bias, dot_general), (h, kernel, jnp.zeros((), bias.dtype))
-
-
-def _gelu_dense_backward(dot_general, residuals, d_y):
-  h, kernel, bias_dtype = residuals
-  h = recompute.after(h, d_y)  # else XLA computes the GELU again during the forward and keeps it
-  a, gelu_vjp = jax.vjp(exact_gelu, h)
-  _, dense_vjp = jax.vjp(functools.partial(_dense, dot_general), a, kernel)
-  d_a, d_kernel = dense_vjp(d_y)
-  d_bias = jnp.sum(d_y.reshape(-1, d_y.shape[-1]), 0, dtype=jnp.float32).astype(bias_dtype.dtype)
-  return gelu_vjp(d_a)[0], d_kernel, d_bias
-
-
-gelu_dense.defvjp(_gelu_dense_forward, _gelu_dense_backward)

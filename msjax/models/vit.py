@@ -15,8 +15,9 @@ import jax.numpy as jnp
 
 from msjax.models import layers, matmul
 from msjax.models.attention import token_attention
-from msjax.models.gelu import gelu_dense
+from msjax.models.gelu import exact_gelu
 from msjax.models.layer_norm import LayerNorm
+from msjax.models.scaled_dense import scaled_dense
 
 PATCH = 14
 LN_EPS = 1e-6
@@ -69,11 +70,28 @@ class Attention(nn.Module):
   matmul_dtype: Any = None  # see msjax/models/matmul.py
 
   @nn.compact
-  def __call__(self, x):  # [B, N, D]
+  def __call__(self, x, gamma):  # [B, N, D], the LayerScale after proj [D]
     d = x.shape[-1]
     # The fused qkv's output axis is laid out (3, heads, head_dim), as in torch.
     qkv = dense(3 * d, "qkv", self.dtype, self.matmul_dtype)(x)
-    return dense(d, "proj", self.dtype, self.matmul_dtype)(token_attention(qkv, self.heads))
+    return ScaledDense(d, None, self.dtype, self.matmul_dtype, name="proj")(
+        token_attention(qkv, self.heads), gamma)
+
+
+class ScaledDense(nn.Module):
+  """`nn.Dense(features)(activation(a)) * gamma` with nn.Dense's parameters and
+  the gradient of msjax.models.scaled_dense (it keeps only a)."""
+  features: int
+  activation: Any = None
+  dtype: Any = jnp.float32
+  matmul_dtype: Any = None
+
+  @nn.compact
+  def __call__(self, a, gamma):  # [..., k], [features] -> [..., features]
+    kernel = self.param("kernel", dense_init, (a.shape[-1], self.features), jnp.float32)
+    bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+    a, kernel, bias, gamma = nn.dtypes.promote_dtype(a, kernel, bias, gamma, dtype=self.dtype)
+    return scaled_dense(a, kernel, bias, gamma, self.activation, matmul.dot_general(self.matmul_dtype))
 
 
 class Mlp(nn.Module):
@@ -82,25 +100,10 @@ class Mlp(nn.Module):
   matmul_dtype: Any = None
 
   @nn.compact
-  def __call__(self, x):
+  def __call__(self, x, gamma):  # [B, N, D], the LayerScale after fc2 [D]
     h = dense(self.hidden, "fc1", self.dtype, self.matmul_dtype)(x)
-    # torch's nn.GELU is exact; fused with fc2, so that the gradient keeps h only.
-    return GeluDense(x.shape[-1], self.dtype, self.matmul_dtype, name="fc2")(h)
-
-
-class GeluDense(nn.Module):
-  """`nn.Dense(features)(exact_gelu(h))` with nn.Dense's parameters, the
-  gradient of msjax.models.gelu.gelu_dense."""
-  features: int
-  dtype: Any = jnp.float32
-  matmul_dtype: Any = None
-
-  @nn.compact
-  def __call__(self, h):  # [..., k] -> [..., features]
-    kernel = self.param("kernel", dense_init, (h.shape[-1], self.features), jnp.float32)
-    bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
-    h, kernel, bias = nn.dtypes.promote_dtype(h, kernel, bias, dtype=self.dtype)
-    return gelu_dense(h, kernel, bias, matmul.dot_general(self.matmul_dtype))
+    # torch's nn.GELU is exact; applied inside fc2, whose gradient then keeps h only.
+    return ScaledDense(x.shape[-1], exact_gelu, self.dtype, self.matmul_dtype, name="fc2")(h, gamma)
 
 
 class SwiGLU(nn.Module):
@@ -117,13 +120,13 @@ class SwiGLU(nn.Module):
 
 
 class LayerScale(nn.Module):
+  """DINOv2's LayerScale parameter: `__call__(width)` -> gamma `[width]`,
+  which the branch's last Dense layer multiplies by (ScaledDense)."""
   init_value: float = 1.0
 
   @nn.compact
-  def __call__(self, x):
-    gamma = self.param("gamma", nn.initializers.constant(self.init_value),
-                       (x.shape[-1],), jnp.float32)
-    return x * gamma.astype(x.dtype)
+  def __call__(self, width: int):
+    return self.param("gamma", nn.initializers.constant(self.init_value), (width,), jnp.float32)
 
 
 class Block(nn.Module):
@@ -137,13 +140,13 @@ class Block(nn.Module):
   def __call__(self, x):  # [B, N, D]
     d = x.shape[-1]
     norm = lambda name: LayerNorm(LN_EPS, dtype=self.dtype, name=name)
-    x = x + LayerScale(name="ls1")(
-        Attention(self.heads, self.dtype, self.matmul_dtype, name="attn")(norm("norm1")(x)))
+    x = x + Attention(self.heads, self.dtype, self.matmul_dtype, name="attn")(
+        norm("norm1")(x), LayerScale(name="ls1")(d))
     if self.ffn == "swiglu":
       ffn = SwiGLU(swiglu_hidden(d, self.mlp_ratio), self.dtype, self.matmul_dtype, name="mlp")
-    else:
-      ffn = Mlp(int(d * self.mlp_ratio), self.dtype, self.matmul_dtype, name="mlp")
-    return x + LayerScale(name="ls2")(ffn(norm("norm2")(x)))
+      return x + ffn(norm("norm2")(x)) * LayerScale(name="ls2")(d).astype(x.dtype)
+    mlp = Mlp(int(d * self.mlp_ratio), self.dtype, self.matmul_dtype, name="mlp")
+    return x + mlp(norm("norm2")(x), LayerScale(name="ls2")(d))
 
 
 class DINOv2(nn.Module):
