@@ -9,7 +9,9 @@ fused into the gradient's elementwise work.
 
 Same parameters (`scale`, `bias`) and arithmetic as `flax.linen.LayerNorm`
 with its defaults: float32 statistics, variance as `E[x^2] - E[x]^2` clipped
-at 0.
+at 0. `layer_norm_dense` is a LayerNorm and the Dense layer after it (the
+ViT blocks' norm1 -> qkv and norm2 -> fc1): the normalized tokens, which the
+kernel's gradient reads, are recomputed as well (0.1 GB of the same plan).
 """
 
 from __future__ import annotations
@@ -20,6 +22,9 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from jax import lax
+
+from msjax.models import recompute
 
 
 def _statistics(x, epsilon):
@@ -74,8 +79,54 @@ class LayerNorm(nn.Module):
 
   @nn.compact
   def __call__(self, x):
-    width = x.shape[-1]
-    scale = self.param("scale", nn.initializers.ones, (width,), jnp.float32)
-    bias = self.param("bias", nn.initializers.zeros, (width,), jnp.float32)
+    scale, bias = LayerNormWeights.parameters(self, x.shape[-1])
     dtype = self.dtype or jnp.result_type(x, jnp.float32)
     return layer_norm(x, scale, bias, float(self.epsilon), jnp.dtype(dtype))
+
+
+class LayerNormWeights(nn.Module):
+  """A LayerNorm's parameters without the normalization, for a caller that
+  normalizes them itself (`layer_norm_dense`): `__call__(width)` -> (scale, bias)."""
+
+  @staticmethod
+  def parameters(module: nn.Module, width: int):
+    return (module.param("scale", nn.initializers.ones, (width,), jnp.float32),
+            module.param("bias", nn.initializers.zeros, (width,), jnp.float32))
+
+  @nn.compact
+  def __call__(self, width: int):
+    return self.parameters(self, width)
+
+
+def _dense(dot_general, y, kernel):
+  return dot_general(y, kernel, (((y.ndim - 1,), (0,)), ((), ())))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7))
+def layer_norm_dense(x, scale, bias, kernel, dense_bias, epsilon: float, dtype, dot_general=lax.dot_general):
+  """`layer_norm(x, scale, bias) @ kernel + dense_bias`: x `[..., width]`,
+  kernel `[width, n]` and dense_bias `[n]` in `dtype` -> `[..., n]`, the
+  product by `dot_general` (msjax/models/matmul.py's for rounded matmuls).
+  The gradient keeps what layer_norm's keeps, not the normalized tokens,
+  which the kernel's gradient reads: it recomputes them."""
+  return _dense(dot_general, layer_norm(x, scale, bias, epsilon, dtype), kernel) + dense_bias
+
+
+def _dense_forward(x, scale, bias, kernel, dense_bias, epsilon, dtype, dot_general):
+  mean, rstd = _statistics(x, epsilon)
+  y = _normalize(x, scale, bias, mean, rstd, dtype)
+  return _dense(dot_general, y, kernel) + dense_bias, (x, scale, bias, kernel, mean, rstd, dense_bias)
+
+
+def _dense_backward(epsilon, dtype, dot_general, residuals, d_out):
+  x, scale, bias, kernel, mean, rstd, dense_bias = residuals
+  # Tied to d_out: else XLA normalizes again during the forward and keeps it.
+  y = _normalize(recompute.after(x, d_out), scale, bias, mean, rstd, dtype)
+  (d_kernel,) = jax.vjp(lambda k: _dense(dot_general, y, k), kernel)[1](d_out)
+  (d_y,) = jax.vjp(lambda t: _dense(dot_general, t, kernel), y)[1](d_out)
+  d_dense_bias = jnp.sum(d_out.astype(jnp.float32).reshape(-1, d_out.shape[-1]), 0)
+  d_x, d_scale, d_bias = _backward(epsilon, dtype, (x, scale, mean, rstd), d_y)
+  return d_x, d_scale, d_bias, d_kernel, d_dense_bias.astype(dense_bias.dtype)
+
+
+layer_norm_dense.defvjp(_dense_forward, _dense_backward)

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from msjax.models import layers, matmul
 from msjax.models.attention import token_attention
 from msjax.models.gelu import exact_gelu
-from msjax.models.layer_norm import LayerNorm
+from msjax.models.layer_norm import LayerNorm, LayerNormWeights, layer_norm, layer_norm_dense
 from msjax.models.scaled_dense import scaled_dense
 
 PATCH = 14
@@ -70,12 +70,28 @@ class Attention(nn.Module):
   matmul_dtype: Any = None  # see msjax/models/matmul.py
 
   @nn.compact
-  def __call__(self, x, gamma):  # [B, N, D], the LayerScale after proj [D]
+  def __call__(self, x, norm, gamma):  # [B, N, D], norm1's (scale, bias), the LayerScale after proj [D]
     d = x.shape[-1]
     # The fused qkv's output axis is laid out (3, heads, head_dim), as in torch.
-    qkv = dense(3 * d, "qkv", self.dtype, self.matmul_dtype)(x)
+    qkv = NormDense(3 * d, self.dtype, self.matmul_dtype, name="qkv")(x, norm)
     return ScaledDense(d, None, self.dtype, self.matmul_dtype, name="proj")(
         token_attention(qkv, self.heads), gamma)
+
+
+class NormDense(nn.Module):
+  """`nn.Dense(features)(LayerNorm(x))` with nn.Dense's parameters (the norm's
+  are the caller's), the gradient of msjax.models.layer_norm.layer_norm_dense."""
+  features: int
+  dtype: Any = jnp.float32
+  matmul_dtype: Any = None
+
+  @nn.compact
+  def __call__(self, x, norm):  # [..., k], (scale, bias) [k] -> [..., features]
+    kernel = self.param("kernel", dense_init, (x.shape[-1], self.features), jnp.float32)
+    bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+    kernel, bias = nn.dtypes.promote_dtype(kernel, bias, dtype=self.dtype)
+    return layer_norm_dense(x, *norm, kernel, bias, LN_EPS, jnp.dtype(self.dtype),
+                            matmul.dot_general(self.matmul_dtype))
 
 
 class ScaledDense(nn.Module):
@@ -100,8 +116,8 @@ class Mlp(nn.Module):
   matmul_dtype: Any = None
 
   @nn.compact
-  def __call__(self, x, gamma):  # [B, N, D], the LayerScale after fc2 [D]
-    h = dense(self.hidden, "fc1", self.dtype, self.matmul_dtype)(x)
+  def __call__(self, x, norm, gamma):  # [B, N, D], norm2's (scale, bias), the LayerScale after fc2 [D]
+    h = NormDense(self.hidden, self.dtype, self.matmul_dtype, name="fc1")(x, norm)
     # torch's nn.GELU is exact; applied inside fc2, whose gradient then keeps h only.
     return ScaledDense(x.shape[-1], exact_gelu, self.dtype, self.matmul_dtype, name="fc2")(h, gamma)
 
@@ -139,14 +155,16 @@ class Block(nn.Module):
   @nn.compact
   def __call__(self, x):  # [B, N, D]
     d = x.shape[-1]
-    norm = lambda name: LayerNorm(LN_EPS, dtype=self.dtype, name=name)
+    # The norms are applied inside the Dense layers after them (NormDense).
+    norm = lambda name: LayerNormWeights(name=name)(d)
     x = x + Attention(self.heads, self.dtype, self.matmul_dtype, name="attn")(
-        norm("norm1")(x), LayerScale(name="ls1")(d))
+        x, norm("norm1"), LayerScale(name="ls1")(d))
     if self.ffn == "swiglu":
       ffn = SwiGLU(swiglu_hidden(d, self.mlp_ratio), self.dtype, self.matmul_dtype, name="mlp")
-      return x + ffn(norm("norm2")(x)) * LayerScale(name="ls2")(d).astype(x.dtype)
+      normed = layer_norm(x, *norm("norm2"), LN_EPS, jnp.dtype(self.dtype))
+      return x + ffn(normed) * LayerScale(name="ls2")(d).astype(x.dtype)
     mlp = Mlp(int(d * self.mlp_ratio), self.dtype, self.matmul_dtype, name="mlp")
-    return x + mlp(norm("norm2")(x), LayerScale(name="ls2")(d))
+    return x + mlp(x, norm("norm2"), LayerScale(name="ls2")(d))
 
 
 class DINOv2(nn.Module):
