@@ -96,3 +96,22 @@ def test_kernel_gradient_pads_x_in_the_backward():
   one_map = 256 * 256 * 8 * 4
   added = _planned_chain_gradient_memory(8) - _planned_chain_gradient_memory(4)
   assert added < 5.5 * one_map, added / one_map
+
+
+@pytest.mark.parametrize("factor", [4, 2])
+def test_block_transposed_conv_is_a_drop_in_for_flax_conv_transpose(factor):
+  x = jnp.asarray(np.random.default_rng(4).normal(size=(2, 3, 5, 6)), jnp.float32)
+  ours = conv.BlockTransposedConv(4, factor)
+  theirs = nn.ConvTranspose(4, (factor, factor), strides=(factor, factor), padding="VALID",
+                            transpose_kernel=True)
+  key = jax.random.key(5)
+  params, flax_params = ours.init(key, x), theirs.init(key, x)
+  for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(flax_params)):
+    np.testing.assert_array_equal(a, b)  # same names, shapes and initializers
+  params = jax.tree.map(lambda a: a + 0.1, params)  # a nonzero bias
+  d_y = jnp.asarray(np.random.default_rng(6).normal(size=(2, 3 * factor, 5 * factor, 4)), jnp.float32)
+  out, vjp = jax.vjp(ours.apply, params, x)
+  flax_out, flax_vjp = jax.vjp(theirs.apply, params, x)
+  np.testing.assert_allclose(out, flax_out, rtol=1e-5, atol=1e-5)
+  for a, b in zip(jax.tree.leaves(vjp(d_y)), jax.tree.leaves(flax_vjp(d_y))):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)

@@ -172,3 +172,26 @@ class ConvWeights(nn.Module):
   @nn.compact
   def __call__(self, in_channels: int):
     return _parameters(self, self.kernel_size, in_channels, self.features, use_bias=True)
+
+
+class BlockTransposedConv(nn.Module):
+  """`nn.ConvTranspose(features, (s, s), strides=(s, s), padding="VALID",
+  transpose_kernel=True)`, torch's ConvTranspose2d with the stride equal to
+  the kernel, as one matmul: each input pixel writes its own s x s block of
+  the output. XLA:CPU ran the transposed conv as a conv over the
+  zero-dilated input, s^2 times the arithmetic (the DPT heads' 4x and 2x
+  resize layers). The same parameters, initializers and values."""
+  features: int
+  factor: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):  # [B, h, w, C] -> [B, s h, s w, features]
+    s = self.factor
+    kernel = self.param("kernel", nn.initializers.lecun_normal(), (s, s, self.features, x.shape[-1]),
+                        jnp.float32)
+    bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+    x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+    b, h, w, _ = x.shape
+    blocks = jnp.einsum("bijc,pqoc->bipjqo", x, kernel)  # output pixel (s i + p, s j + q)
+    return blocks.reshape(b, s * h, s * w, self.features) + bias

@@ -37,11 +37,10 @@ def resize_layer(i: int, channels: int, dtype):
     return lambda x: x
   if i == 3:
     return conv3x3(channels, "resize_layers_3", dtype, strides=2)
-  factor = 4 if i == 0 else 2
-  # transpose_kernel: torch's ConvTranspose2d orientation, and its kernel maps
-  # onto Flax's with the same permutation as a Conv's.
-  return nn.ConvTranspose(channels, (factor, factor), strides=(factor, factor), padding="VALID",
-                          transpose_kernel=True, dtype=dtype, name=f"resize_layers_{i}")
+  # nn.ConvTranspose(transpose_kernel=True): torch's ConvTranspose2d
+  # orientation, and its kernel maps onto Flax's with the same permutation as
+  # a Conv's; computed as a matmul (conv.BlockTransposedConv).
+  return conv.BlockTransposedConv(channels, 4 if i == 0 else 2, dtype, name=f"resize_layers_{i}")
 
 
 class ResidualConvUnit(nn.Module):
