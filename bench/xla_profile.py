@@ -51,7 +51,9 @@ PARTS = (
     ("head reassemble (projects, resize layers)", r"head/(projects|resize_layers|anchor_proj)"),
     ("head layer*_rn", r"head/scratch/layer\d_rn"),
     ("head fusion blocks (refinenet)", r"head/scratch/refinenet"),
-    ("head output convs", r"head/(scratch/output_conv|mask_conv)"),
+    # The banded output layers (msjax/models/output_layers.py) run in a loop
+    # whose ops carry no module names: scratch/while.
+    ("head output layers (banded)", r"head/(scratch/(output_conv|while)|mask_conv)"),
     ("head other", r"head"),
 )
 KINDS = (("convolution", r"conv"), ("dot / matmul", r"dot|ynn|xnn|gemm"), ("gather", r"gather"),
