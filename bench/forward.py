@@ -38,7 +38,7 @@ import transformers
 from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
 
 from msjax.convert import dav2
-from msjax.models import ANCHORS, ENCODERS, HEADS, attention, build_model
+from msjax.models import ANCHORS, ENCODERS, HEADS, attention, build_model, output_layers
 
 MATMUL_SIDE = 2048
 
@@ -84,9 +84,10 @@ def matmul_gflops(runs: int) -> float:
 
 def flops(fn, params, x) -> float:
   """XLA's FLOP count of one call of the jitted `fn`, traced afresh with the
-  attention batched over heads (`attention.batched_forward`: XLA counts the
-  body of the CPU forward's loop over heads once)."""
-  with attention.batched_forward():
+  attention batched over heads and the heads' output layers in one band
+  (`attention.batched_forward`, `output_layers.whole_map`: XLA counts the
+  body of a loop once)."""
+  with attention.batched_forward(), output_layers.whole_map():
     cost = jax.jit(lambda *a: fn.__wrapped__(*a)).lower(params, x).compile().cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
   return float(cost.get("flops", float("nan")))

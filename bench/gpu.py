@@ -28,6 +28,7 @@ import ml_collections
 import numpy as np
 
 from msjax import models, parallel
+from msjax.models import output_layers
 from msjax.train import optimizer as optimizer_lib
 from msjax.train import state as state_lib
 from msjax.train import step as step_lib
@@ -49,8 +50,12 @@ def _median_s(fn, runs: int) -> tuple[float, list]:
   return statistics.median(times), times
 
 
-def _flops(compiled) -> float:
-  cost = compiled.cost_analysis()
+def _flops(lower) -> float:
+  """XLA's FLOP count of `lower()`'s program, traced afresh with the heads'
+  output layers in one band (`output_layers.whole_map`: XLA counts a loop's
+  body once)."""
+  with output_layers.whole_map():
+    cost = lower().compile().cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
   return float(cost.get("flops", float("nan")))
 
@@ -63,8 +68,9 @@ def train_step(size: int, batch: int, runs: int) -> dict:
   mesh = parallel.make_mesh(1, 1, devices=jax.devices()[:1])
   state, shardings = state_lib.create_train_state(model, model_config, optimizer, mesh, seed=0,
                                                   image_size=(size, size))
-  step = step_lib.jit_train_step(
+  make_step = lambda: step_lib.jit_train_step(
       step_lib.train_step_fn(step_lib.make_loss_fn(model, model_config, {}), optimizer), mesh, shardings)
+  step = make_step()
   rng = np.random.default_rng(0)
   batch_data = parallel.global_batch(dict(
       image=rng.integers(0, 256, (batch, size, size, 3), dtype=np.uint8),
@@ -78,7 +84,7 @@ def train_step(size: int, batch: int, runs: int) -> dict:
     jax.block_until_ready(metrics["loss"])
 
   median, times = _median_s(run, runs)
-  flops = _flops(compiled)
+  flops = _flops(lambda: make_step().lower(state, batch_data))
   return dict(model="metric_solver vitl", dtype="bfloat16", size=size, batch=batch, median_step_s=median,
               step_s=times, images_per_s=batch / median, tflop_per_step=flops / 1e12,
               achieved_tflop_s=flops / median / 1e12)
@@ -90,10 +96,10 @@ def inference(encoder: str, size: int, batch: int, runs: int) -> dict:
   params = models.init_params(config, jax.random.key(0))
   images = jnp.asarray(np.random.default_rng(0).normal(size=(batch, size, size, 3)), jnp.float32)
   anchor_idx = jnp.full((batch,), 3, jnp.int32)
-  forward = jax.jit(lambda p, x, i: model.apply({"params": p}, x, i)["near"])
-  compiled = forward.lower(params, images, anchor_idx).compile()
+  make_forward = lambda: jax.jit(lambda p, x, i: model.apply({"params": p}, x, i)["near"])
+  compiled = make_forward().lower(params, images, anchor_idx).compile()
   median, times = _median_s(lambda: compiled(params, images, anchor_idx).block_until_ready(), runs)
-  flops = _flops(compiled)
+  flops = _flops(lambda: make_forward().lower(params, images, anchor_idx))
   return dict(encoder=encoder, dtype="bfloat16", size=size, batch=batch, median_s=median, times_s=times,
               images_per_s=batch / median, achieved_tflop_s=flops / median / 1e12)
 

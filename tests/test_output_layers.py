@@ -146,3 +146,21 @@ def test_banding_bounds_the_planned_memory_of_the_gradient():
   assert whole > 3 * full_map and one_band > 2 * full_map
   # Less than one full-resolution tensor: what is left is the band's, the input's and the output's.
   assert banded < full_map and banded < one_band / 4, (banded, one_band, whole)
+
+
+def test_whole_map_counts_every_band_for_the_cost_analysis():
+  """XLA counts a loop's body once: banded, the FLOP count is about one
+  band's; traced within whole_map() it is the whole map's."""
+  rng = np.random.default_rng(4)
+  shape, stages, channels, n = CASES[0]
+  x = jnp.asarray(rng.normal(size=shape), jnp.float32)
+  convs, outputs = make_weights(rng, channels, n)
+
+  def flops(band_bytes):
+    f = jax.jit(lambda x: output_layers.output_layers(x, stages, convs, outputs, band_bytes))
+    return f.lower(x).compile().cost_analysis()["flops"]
+
+  one_band = flops(1 << 30)
+  assert flops(700) < one_band / 2  # several bands, the body counted once
+  with output_layers.whole_map():
+    assert flops(700) == one_band

@@ -24,6 +24,7 @@ next conv's zero padding; its column interpolation is layers.resample_axis.
 
 from __future__ import annotations
 
+import contextlib
 from typing import NamedTuple, Sequence
 
 import flax.linen as nn
@@ -37,6 +38,22 @@ from msjax.models import conv, layers
 # One band of the full-resolution map, per image: ~60 rows at 518 (C = 32),
 # enough rows for the chunked kernel gradient at both resolutions (conv.MIN_CHUNKS).
 BAND_BYTES = 4 * 1024 * 1024
+
+
+_WHOLE_MAP = [False]
+
+
+@contextlib.contextmanager
+def whole_map():
+  """Within it, functions traced afresh (jax caches traces per function
+  object) compute the output in one band: for XLA's cost analysis, which
+  counts a loop's body once. One band is the model's own arithmetic; the
+  bands' halos add ~10% to what actually runs."""
+  _WHOLE_MAP[0] = True
+  try:
+    yield
+  finally:
+    _WHOLE_MAP[0] = False
 
 
 class Stage(NamedTuple):
@@ -103,6 +120,8 @@ def output_layers(x, stages: Sequence[Stage], convs, outputs, band_bytes: int = 
   b, in_h, in_w, _ = x.shape
   out_h, out_w = stages[-1].size
   n = outputs[0].shape[-1]
+  if _WHOLE_MAP[0]:
+    band_bytes = np.iinfo(np.int64).max
   rows, windows = plan(in_h, stages, out_w * convs[-1][0].shape[2] * x.dtype.itemsize, band_bytes)
   widths = [in_w] + [s.size[1] for s in stages]
   column_taps = [layers.linear_taps(widths[k], widths[k + 1], True, None) for k in range(len(stages))]
