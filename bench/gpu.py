@@ -52,9 +52,9 @@ def _median_s(fn, runs: int) -> tuple[float, list]:
 
 def _flops(lower) -> float:
   """XLA's FLOP count of `lower()`'s program, traced afresh with the heads'
-  output layers in one band (`output_layers.whole_map`: XLA counts a loop's
-  body once)."""
-  with output_layers.whole_map():
+  output layers' forward unrolled (`output_layers.unrolled`: XLA counts a
+  loop's body once; the backward's loop is still counted once)."""
+  with output_layers.unrolled():
     cost = lower().compile().cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
   return float(cost.get("flops", float("nan")))

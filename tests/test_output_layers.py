@@ -148,19 +148,18 @@ def test_banding_bounds_the_planned_memory_of_the_gradient():
   assert banded < full_map and banded < one_band / 4, (banded, one_band, whole)
 
 
-def test_whole_map_counts_every_band_for_the_cost_analysis():
-  """XLA counts a loop's body once: banded, the FLOP count is about one
-  band's; traced within whole_map() it is the whole map's."""
+def test_unrolled_counts_every_band_for_the_cost_analysis():
+  """XLA counts a loop's body once: banded, the FLOP count falls short of the
+  convs' own; traced within unrolled() it counts every band (the same values)."""
   rng = np.random.default_rng(4)
-  shape, stages, channels, n = CASES[0]
+  shape, stages, channels, n = CASES[0]  # [2, 5, 6, 4] -> (10, 12) 4 -> 3 -> (29, 31) 3 -> 5 -> 2
   x = jnp.asarray(rng.normal(size=shape), jnp.float32)
   convs, outputs = make_weights(rng, channels, n)
-
-  def flops(band_bytes):
-    f = jax.jit(lambda x: output_layers.output_layers(x, stages, convs, outputs, band_bytes))
-    return f.lower(x).compile().cost_analysis()["flops"]
-
-  one_band = flops(1 << 30)
-  assert flops(700) < one_band / 2  # several bands, the body counted once
-  with output_layers.whole_map():
-    assert flops(700) == one_band
+  conv_flops = 2 * 2 * (10 * 12 * 9 * 4 * 3 + 29 * 31 * 9 * 3 * 5 + 29 * 31 * 5 * 2)
+  f = lambda: jax.jit(lambda x: output_layers.output_layers(x, stages, convs, outputs, 700))
+  banded, banded_values = f().lower(x).compile().cost_analysis()["flops"], f()(x)
+  with output_layers.unrolled():
+    g = f()
+    unrolled = g.lower(x).compile().cost_analysis()["flops"]
+  np.testing.assert_allclose(g(x), banded_values, rtol=1e-6, atol=1e-6)
+  assert banded < conv_flops / 2 < conv_flops <= unrolled < 1.5 * conv_flops, (banded, unrolled, conv_flops)

@@ -40,20 +40,19 @@ from msjax.models import conv, layers
 BAND_BYTES = 4 * 1024 * 1024
 
 
-_WHOLE_MAP = [False]
+_UNROLLED = [False]
 
 
 @contextlib.contextmanager
-def whole_map():
+def unrolled():
   """Within it, functions traced afresh (jax caches traces per function
-  object) compute the output in one band: for XLA's cost analysis, which
-  counts a loop's body once. One band is the model's own arithmetic; the
-  bands' halos add ~10% to what actually runs."""
-  _WHOLE_MAP[0] = True
+  object) run the forward's bands as an unrolled loop, the same arithmetic:
+  for XLA's cost analysis, which counts a loop's body once."""
+  _UNROLLED[0] = True
   try:
     yield
   finally:
-    _WHOLE_MAP[0] = False
+    _UNROLLED[0] = False
 
 
 class Stage(NamedTuple):
@@ -120,19 +119,23 @@ def output_layers(x, stages: Sequence[Stage], convs, outputs, band_bytes: int = 
   b, in_h, in_w, _ = x.shape
   out_h, out_w = stages[-1].size
   n = outputs[0].shape[-1]
-  if _WHOLE_MAP[0]:
-    band_bytes = np.iinfo(np.int64).max
   rows, windows = plan(in_h, stages, out_w * convs[-1][0].shape[2] * x.dtype.itemsize, band_bytes)
   widths = [in_w] + [s.size[1] for s in stages]
   column_taps = [layers.linear_taps(widths[k], widths[k + 1], True, None) for k in range(len(stages))]
   interpolations = tuple(jnp.asarray(w.interpolation) for w in windows)
-  starts, span = jnp.asarray(windows[0].starts), windows[0].interpolation.shape[-1]
+  bands_start = windows[0].starts
+  starts, span = jnp.asarray(bands_start), windows[0].interpolation.shape[-1]
   rows_of = lambda a, start: lax.dynamic_slice_in_dim(a, start, span, axis=1)
   band = lambda x_rows, interpolation_k, weights: _band(x_rows, interpolation_k, weights, stages, column_taps)
 
   @jax.custom_vjp
   def banded(x, weights):
-    per_band = lax.map(lambda k: band(rows_of(x, k[0]), k[1], weights), (starts, interpolations))
+    one = lambda k: band(rows_of(x, k[0]), k[1], weights)
+    if _UNROLLED[0]:
+      per_band = jnp.stack([one(jax.tree.map(lambda a: a[i], (starts, interpolations)))
+                            for i in range(len(bands_start))])
+    else:
+      per_band = lax.map(one, (starts, interpolations))
     per_band = jnp.moveaxis(per_band, 0, 1)  # [B, bands, rows, W, n]
     return per_band.reshape(b, -1, out_w, n)[:, :out_h]
 
