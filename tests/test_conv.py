@@ -115,3 +115,20 @@ def test_block_transposed_conv_is_a_drop_in_for_flax_conv_transpose(factor):
   np.testing.assert_allclose(out, flax_out, rtol=1e-5, atol=1e-5)
   for a, b in zip(jax.tree.leaves(vjp(d_y)), jax.tree.leaves(flax_vjp(d_y))):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
+def test_in_loop_uses_the_chunked_kernel_gradient_on_small_maps():
+  """A small map keeps XLA's kernel gradient, except inside a loop body
+  (`in_loop`), where XLA:CPU ran it 40-100x slower: there the chunked one
+  (a scan over chunks) runs, with the same values."""
+  rng = np.random.default_rng(7)
+  x = jnp.asarray(rng.normal(size=(2, 6, 7, 4)), jnp.float32)
+  kernel = jnp.asarray(rng.normal(size=(3, 3, 4, 5)), jnp.float32)
+  dy = jnp.asarray(rng.normal(size=(2, 6, 7, 5)), jnp.float32)
+  assert 6 * 7 < conv.MIN_CHUNKS * conv._chunk_rows(4)
+  gradient = lambda in_loop: lambda x, k: jax.vjp(
+      lambda x, k: conv.conv2d(x, k, ((1, 1), (1, 1)), in_loop), x, k)[1](dy)
+  assert "scan" not in str(jax.make_jaxpr(gradient(False))(x, kernel))
+  assert "scan" in str(jax.make_jaxpr(gradient(True))(x, kernel))
+  for a, b in zip(jax.jit(gradient(True))(x, kernel), gradient(False)(x, kernel)):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)

@@ -128,24 +128,25 @@ def test_bfloat16_follows_float32():
 
 
 def test_banding_bounds_the_planned_memory_of_the_gradient():
-  """The whole map's gradient keeps several full-resolution tensors; the banded one a few bands'."""
+  """The whole map's gradient keeps several full-resolution tensors; the
+  banded one a few bands' and the chunked kernel gradient's working set
+  (here 1.2 full maps against 4.3 for the whole map and 5.7 in one band)."""
   rng = np.random.default_rng(3)
-  stages = (Stage((48, 48), False), Stage((96, 96), True))
-  x = jnp.asarray(rng.normal(size=(2, 24, 24, 16)), jnp.float32)
+  stages = (Stage((96, 96), False), Stage((192, 192), True))
+  x = jnp.asarray(rng.normal(size=(2, 48, 48, 16)), jnp.float32)
   convs, outputs = make_weights(rng, (16, 16, 16), 2)
-  full_map = 2 * 96 * 96 * 16 * 4  # one [B, H, W, C] float32 tensor
 
   def temp_bytes(f):
     loss = lambda x, c, o: jnp.sum(f(x, c, o) ** 2)
     compiled = jax.jit(jax.grad(loss, argnums=(0, 1, 2))).lower(x, convs, outputs).compile()
     return compiled.memory_analysis().temp_size_in_bytes
 
-  banded = temp_bytes(lambda x, c, o: output_layers.output_layers(x, stages, c, o, 96 * 16 * 4 * 12))
+  full_map = 2 * 192 * 192 * 16 * 4  # one [B, H, W, C] float32 tensor
+  banded = temp_bytes(lambda x, c, o: output_layers.output_layers(x, stages, c, o, 192 * 16 * 4 * 16))
   one_band = temp_bytes(lambda x, c, o: output_layers.output_layers(x, stages, c, o, 1 << 30))
   whole = temp_bytes(lambda x, c, o: whole_map(x, stages, c, o))
-  assert whole > 3 * full_map and one_band > 2 * full_map
-  # Less than one full-resolution tensor: what is left is the band's, the input's and the output's.
-  assert banded < full_map and banded < one_band / 4, (banded, one_band, whole)
+  assert whole > 3 * full_map and one_band > 3 * full_map
+  assert banded < whole / 2 and banded < one_band / 3, (banded / full_map, one_band / full_map, whole / full_map)
 
 
 def test_unrolled_counts_every_band_for_the_cost_analysis():

@@ -66,7 +66,7 @@ def kernel_gradient(x, dy, kernel_shape: Sequence[int], padding: Padding, chunk:
   # nonzero row is `rows - 1 - largest shift`, so its first `n` rows meet
   # every shifted x without reading past the end.
   n = rows - shifts[-1]
-  chunk = chunk or _chunk_rows(c)
+  chunk = min(chunk or _chunk_rows(c), n)  # a map smaller than a chunk is one chunk
   steps = -(-n // chunk)
   dy_flat = jnp.pad(dy, ((0, 0), (0, hp - ho), (0, wp - wo), (0, 0))).reshape(b, rows, d)
   dy_flat = jnp.pad(dy_flat[:, :n], ((0, 0), (0, steps * chunk - n), (0, 0)))
@@ -89,14 +89,19 @@ def _chunk_rows(channels: int) -> int:
   return int(np.clip(2 ** round(np.log2(CHUNK_BYTES / (4 * channels))), 512, 8192))
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def conv2d(x, kernel, padding: Padding):
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def conv2d(x, kernel, padding: Padding, in_loop: bool = False):
   """Stride-1 conv: x `[B, H, W, C_in]`, kernel `[kh, kw, C_in, C_out]`, explicit
-  padding ((top, bottom), (left, right)) -> `[B, Ho, Wo, C_out]`."""
+  padding ((top, bottom), (left, right)) -> `[B, Ho, Wo, C_out]`.
+
+  `in_loop`: the conv runs inside a loop body (msjax/models/output_layers.py).
+  There XLA:CPU ran its own kernel gradient 40-100x slower than at the top
+  level (bench numbers in docs/BENCHMARKS.md), so the chunked one is used
+  for maps of any size."""
   return _conv(x, kernel, padding)
 
 
-def _conv2d_fwd(x, kernel, padding):
+def _conv2d_fwd(x, kernel, padding, in_loop):
   return _conv(x, kernel, padding), (x, kernel)
 
 
@@ -111,11 +116,11 @@ def input_gradient(dy, kernel, padding: Padding):
   return _conv(dy, flipped, ((kh - 1 - top, kh - 1 - bottom), (kw - 1 - left, kw - 1 - right)))
 
 
-def _conv2d_bwd(padding, residuals, dy):
+def _conv2d_bwd(padding, in_loop, residuals, dy):
   x, kernel = residuals
   dx = input_gradient(dy, kernel, padding)
   xla_gradient = lambda x, dy: jax.vjp(lambda k: _conv(x, k, padding), kernel)[1](dy)[0]
-  if x.shape[1] * x.shape[2] < MIN_CHUNKS * _chunk_rows(x.shape[-1]):
+  if not in_loop and x.shape[1] * x.shape[2] < MIN_CHUNKS * _chunk_rows(x.shape[-1]):
     return dx, xla_gradient(x, dy)  # a small map: XLA's is as fast (bench/conv_grad.py)
   # Only XLA:CPU's kernel gradient is slow; GPUs and TPUs keep their own.
   # x tied to dy: else XLA pads and flattens x during the forward and keeps

@@ -35,8 +35,8 @@ from jax import lax
 
 from msjax.models import conv, layers
 
-# One band of the full-resolution map, per image: ~60 rows at 518 (C = 32),
-# enough rows for the chunked kernel gradient at both resolutions (conv.MIN_CHUNKS).
+# One band of the full-resolution map, per image: ~58 rows at 518 (C = 32).
+# 2-16 MiB took the same time (bench numbers in docs/BENCHMARKS.md).
 BAND_BYTES = 4 * 1024 * 1024
 
 
@@ -105,7 +105,7 @@ def _band(x_rows, interpolations, weights, stages, column_taps):
   for stage, interpolation, (kernel, bias), taps in zip(stages, interpolations, convs, column_taps):
     x_rows = jnp.einsum("rs,bswc->brwc", interpolation.astype(x_rows.dtype), x_rows)
     x_rows = layers.resample_axis(x_rows, 2, *taps)  # [B, rows + 2, W, C]: the halo pads the rows
-    x_rows = conv.conv2d(x_rows, kernel, ((0, 0), (1, 1))) + bias
+    x_rows = conv.conv2d(x_rows, kernel, ((0, 0), (1, 1)), True) + bias  # in the bands' loop
     if stage.relu:
       x_rows = nn.relu(x_rows)
   return jnp.einsum("brwc,cn->brwn", x_rows, out_kernel) + out_bias
