@@ -26,7 +26,8 @@ def unfused(a, kernel, bias, gamma, activation=None, dot=None):
 
 
 def _arguments(rng, shape=(2, 7, 12), n=5):
-  return (jnp.asarray(rng.normal(size=shape) * 2, jnp.float32), jnp.asarray(rng.normal(size=(shape[-1], n)), jnp.float32),
+  return (jnp.asarray(rng.normal(size=shape) * 2, jnp.float32),
+          jnp.asarray(rng.normal(size=(shape[-1], n)), jnp.float32),
           jnp.asarray(rng.normal(size=(n,)), jnp.float32), jnp.asarray(rng.normal(size=(n,)), jnp.float32))
 
 
@@ -52,7 +53,8 @@ def test_gamma_gradient_is_exact_where_gamma_is_zero():
   gamma = jnp.zeros(5)
   d_y = jnp.asarray(rng.normal(size=(2, 7, 5)), jnp.float32)
   got = jax.vjp(lambda g: scaled_dense(a, kernel, bias, g), gamma)[1](d_y)[0]
-  want = np.einsum("bmn,bmn->n", np.asarray(d_y, np.float64), np.asarray(a, np.float64) @ np.asarray(kernel) + np.asarray(bias))
+  z = np.asarray(a, np.float64) @ np.asarray(kernel) + np.asarray(bias)
+  want = np.einsum("bmn,bmn->n", np.asarray(d_y, np.float64), z)
   assert np.all(np.isfinite(got))
   np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
 

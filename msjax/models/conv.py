@@ -126,7 +126,8 @@ def _conv2d_bwd(padding, in_loop, residuals, dy):
   # x tied to dy: else XLA pads and flattens x during the forward and keeps
   # that copy beside x until the backward (msjax/models/recompute.py).
   dk = lax.platform_dependent(
-      x, dy, cpu=lambda x, dy: kernel_gradient(recompute.after(x, dy), dy, kernel.shape, padding).astype(kernel.dtype),
+      x, dy,
+      cpu=lambda x, dy: kernel_gradient(recompute.after(x, dy), dy, kernel.shape, padding).astype(kernel.dtype),
       default=xla_gradient)
   return dx, dk
 

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from msjax.models import recompute
+from msjax.models import matmul, recompute
 
 
 def _statistics(x, epsilon):
@@ -98,10 +98,6 @@ class LayerNormWeights(nn.Module):
     return self.parameters(self, width)
 
 
-def _dense(dot_general, y, kernel):
-  return dot_general(y, kernel, (((y.ndim - 1,), (0,)), ((), ())))
-
-
 @functools.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7))
 def layer_norm_dense(x, scale, bias, kernel, dense_bias, epsilon: float, dtype, dot_general=lax.dot_general):
   """`layer_norm(x, scale, bias) @ kernel + dense_bias`: x `[..., width]`,
@@ -109,21 +105,22 @@ def layer_norm_dense(x, scale, bias, kernel, dense_bias, epsilon: float, dtype, 
   product by `dot_general` (msjax/models/matmul.py's for rounded matmuls).
   The gradient keeps what layer_norm's keeps, not the normalized tokens,
   which the kernel's gradient reads: it recomputes them."""
-  return _dense(dot_general, layer_norm(x, scale, bias, epsilon, dtype), kernel) + dense_bias
+  return matmul.dense_product(dot_general, layer_norm(x, scale, bias, epsilon, dtype), kernel) + dense_bias
 
 
 def _dense_forward(x, scale, bias, kernel, dense_bias, epsilon, dtype, dot_general):
   mean, rstd = _statistics(x, epsilon)
   y = _normalize(x, scale, bias, mean, rstd, dtype)
-  return _dense(dot_general, y, kernel) + dense_bias, (x, scale, bias, kernel, mean, rstd, dense_bias)
+  out = matmul.dense_product(dot_general, y, kernel) + dense_bias
+  return out, (x, scale, bias, kernel, mean, rstd, dense_bias)
 
 
 def _dense_backward(epsilon, dtype, dot_general, residuals, d_out):
   x, scale, bias, kernel, mean, rstd, dense_bias = residuals
   # Tied to d_out: else XLA normalizes again during the forward and keeps it.
   y = _normalize(recompute.after(x, d_out), scale, bias, mean, rstd, dtype)
-  (d_kernel,) = jax.vjp(lambda k: _dense(dot_general, y, k), kernel)[1](d_out)
-  (d_y,) = jax.vjp(lambda t: _dense(dot_general, t, kernel), y)[1](d_out)
+  (d_kernel,) = jax.vjp(lambda k: matmul.dense_product(dot_general, y, k), kernel)[1](d_out)
+  (d_y,) = jax.vjp(lambda t: matmul.dense_product(dot_general, t, kernel), y)[1](d_out)
   d_dense_bias = jnp.sum(d_out.astype(jnp.float32).reshape(-1, d_out.shape[-1]), 0)
   d_x, d_scale, d_bias = _backward(epsilon, dtype, (x, scale, mean, rstd), d_y)
   return d_x, d_scale, d_bias, d_kernel, d_dense_bias.astype(dense_bias.dtype)

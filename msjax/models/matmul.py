@@ -76,6 +76,12 @@ def rounded_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_e
   return _rounded_matmul(lhs, rhs, matmul_dtype).astype(out_dtype)
 
 
+def dense_product(dot_general, x, kernel):
+  """A Dense layer's product `x [..., k] @ kernel [k, n]` by `dot_general`
+  (lax.dot_general or what `dot_general(matmul_dtype)` returns)."""
+  return dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ())))
+
+
 def dot_general(matmul_dtype=None):
   """The `dot_general` for `nn.Dense(dot_general=...)`: XLA's own for None."""
   if matmul_dtype is None:

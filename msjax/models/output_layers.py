@@ -123,8 +123,7 @@ def output_layers(x, stages: Sequence[Stage], convs, outputs, band_bytes: int = 
   widths = [in_w] + [s.size[1] for s in stages]
   column_taps = [layers.linear_taps(widths[k], widths[k + 1], True, None) for k in range(len(stages))]
   interpolations = tuple(jnp.asarray(w.interpolation) for w in windows)
-  bands_start = windows[0].starts
-  starts, span = jnp.asarray(bands_start), windows[0].interpolation.shape[-1]
+  starts, span = jnp.asarray(windows[0].starts), windows[0].interpolation.shape[-1]
   rows_of = lambda a, start: lax.dynamic_slice_in_dim(a, start, span, axis=1)
   band = lambda x_rows, interpolation_k, weights: _band(x_rows, interpolation_k, weights, stages, column_taps)
 
@@ -133,7 +132,7 @@ def output_layers(x, stages: Sequence[Stage], convs, outputs, band_bytes: int = 
     one = lambda k: band(rows_of(x, k[0]), k[1], weights)
     if _UNROLLED[0]:
       per_band = jnp.stack([one(jax.tree.map(lambda a: a[i], (starts, interpolations)))
-                            for i in range(len(bands_start))])
+                            for i in range(len(windows[0].starts))])
     else:
       per_band = lax.map(one, (starts, interpolations))
     per_band = jnp.moveaxis(per_band, 0, 1)  # [B, bands, rows, W, n]

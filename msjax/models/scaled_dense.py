@@ -22,11 +22,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from msjax.models import recompute
-
-
-def _dense(dot_general, x, kernel):
-  return dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ())))
+from msjax.models import matmul, recompute
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5))
@@ -36,7 +32,7 @@ def scaled_dense(a, kernel, bias, gamma, activation=None, dot_general=lax.dot_ge
   function (msjax.models.gelu.exact_gelu); the product by `dot_general`
   (msjax/models/matmul.py's for rounded matmuls)."""
   x = a if activation is None else activation(a)
-  return (_dense(dot_general, x, kernel) + bias) * gamma
+  return (matmul.dense_product(dot_general, x, kernel) + bias) * gamma
 
 
 def _forward(a, kernel, bias, gamma, activation, dot_general):
@@ -50,8 +46,8 @@ def _backward(activation, dot_general, residuals, d_y):
   else:  # tied: else XLA computes the activation again during the forward and keeps it
     x, activation_vjp = jax.vjp(activation, recompute.after(a, d_y))
   f32 = lambda t: t.astype(jnp.float32)
-  (h,) = jax.vjp(lambda k: _dense(dot_general, x, k), kernel)[1](d_y)  # x^T d_y, [k, n]
-  (d_x,) = jax.vjp(lambda t: _dense(dot_general, t, kernel), x)[1](d_y * gamma)
+  (h,) = jax.vjp(lambda k: matmul.dense_product(dot_general, x, k), kernel)[1](d_y)  # x^T d_y, [k, n]
+  (d_x,) = jax.vjp(lambda t: matmul.dense_product(dot_general, t, kernel), x)[1](d_y * gamma)
   d_y_sum = jnp.sum(f32(d_y).reshape(-1, d_y.shape[-1]), 0)
   d_gamma = jnp.sum(f32(kernel) * f32(h), 0) + f32(bias) * d_y_sum
   d_kernel = (f32(h) * f32(gamma)).astype(kernel.dtype)

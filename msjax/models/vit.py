@@ -78,6 +78,12 @@ class Attention(nn.Module):
         token_attention(qkv, self.heads), gamma)
 
 
+def _dense_parameters(module: nn.Module, in_features: int, features: int):
+  """nn.Dense's parameters as `dense` makes them: kernel `[in, features]`, bias `[features]`."""
+  return (module.param("kernel", dense_init, (in_features, features), jnp.float32),
+          module.param("bias", nn.initializers.zeros, (features,), jnp.float32))
+
+
 class NormDense(nn.Module):
   """`nn.Dense(features)(LayerNorm(x))` with nn.Dense's parameters (the norm's
   are the caller's), the gradient of msjax.models.layer_norm.layer_norm_dense."""
@@ -87,8 +93,7 @@ class NormDense(nn.Module):
 
   @nn.compact
   def __call__(self, x, norm):  # [..., k], (scale, bias) [k] -> [..., features]
-    kernel = self.param("kernel", dense_init, (x.shape[-1], self.features), jnp.float32)
-    bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+    kernel, bias = _dense_parameters(self, x.shape[-1], self.features)
     kernel, bias = nn.dtypes.promote_dtype(kernel, bias, dtype=self.dtype)
     return layer_norm_dense(x, *norm, kernel, bias, LN_EPS, jnp.dtype(self.dtype),
                             matmul.dot_general(self.matmul_dtype))
@@ -104,8 +109,7 @@ class ScaledDense(nn.Module):
 
   @nn.compact
   def __call__(self, a, gamma):  # [..., k], [features] -> [..., features]
-    kernel = self.param("kernel", dense_init, (a.shape[-1], self.features), jnp.float32)
-    bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+    kernel, bias = _dense_parameters(self, a.shape[-1], self.features)
     a, kernel, bias, gamma = nn.dtypes.promote_dtype(a, kernel, bias, gamma, dtype=self.dtype)
     return scaled_dense(a, kernel, bias, gamma, self.activation, matmul.dot_general(self.matmul_dtype))
 
