@@ -85,9 +85,9 @@ def matmul_gflops(runs: int) -> float:
 def flops(fn, params, x) -> float:
   """XLA's FLOP count of one call of the jitted `fn`, traced afresh with the
   attention batched over heads and the heads' output layers unrolled
-  (`attention.batched_forward`, `output_layers.unrolled`: XLA counts the
+  (`attention.batched_heads`, `output_layers.unrolled`: XLA counts the
   body of a loop once)."""
-  with attention.batched_forward(), output_layers.unrolled():
+  with attention.batched_heads(), output_layers.unrolled():
     cost = jax.jit(lambda *a: fn.__wrapped__(*a)).lower(params, x).compile().cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
   return float(cost.get("flops", float("nan")))

@@ -1,6 +1,8 @@
 """msjax.models.attention against jax.nn.dot_product_attention: values and
 gradients (its custom backward recomputes the weights)."""
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,14 +17,19 @@ def reference(q, k, v):  # [B, heads, N, head_dim]; jax's API is [B, N, heads, h
   return t(jax.nn.dot_product_attention(t(q), t(k), t(v)))
 
 
+@pytest.mark.parametrize("per_head", [True, False], ids=["per_head", "batched"])
 @pytest.mark.parametrize("shape", [(2, 3, 17, 8), (1, 6, 50, 64)])
-def test_attention_value_and_gradients_match_jax(shape):
+def test_attention_value_and_gradients_match_jax(shape, per_head):
+  """On CPU, per (image, head) as msjax runs it there, and batched over heads
+  as GPUs and TPUs run it."""
   rng = np.random.default_rng(0)
   q, k, v, d_out = (jnp.asarray(rng.normal(size=shape) * 2, jnp.float32) for _ in range(4))
-  ours, ours_vjp = jax.vjp(softmax_attention, q, k, v)
+  with contextlib.nullcontext() if per_head else attention.batched_heads():
+    ours, ours_vjp = jax.vjp(lambda *a: softmax_attention(*a), q, k, v)
+    ours_grads = jax.jit(ours_vjp)(d_out)
   theirs, theirs_vjp = jax.vjp(reference, q, k, v)
   np.testing.assert_allclose(ours, theirs, rtol=1e-5, atol=1e-5)
-  for name, a, b in zip("qkv", jax.jit(ours_vjp)(d_out), theirs_vjp(d_out)):
+  for name, a, b in zip("qkv", ours_grads, theirs_vjp(d_out)):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4, err_msg=f"d_{name}")
 
 
@@ -35,19 +42,21 @@ def test_attention_gradient_saves_no_weights():
   assert max(sizes) == q.size, sizes
 
 
-def test_batched_forward_gives_the_same_attention():
-  """Under `batched_forward` (what the benchmarks count FLOPs with) the CPU
-  forward is batched over heads instead of looped: the same values."""
+def test_batched_heads_gives_the_same_attention_and_gradients():
+  """Under `batched_heads` (what the benchmarks count FLOPs with) the CPU
+  forward and backward are batched over heads instead of looped: the same
+  values."""
   rng = np.random.default_rng(1)
-  q, k, v = (jnp.asarray(rng.normal(size=(2, 3, 40, 16)), jnp.float32) for _ in range(3))
-  looped = jax.jit(lambda *a: softmax_attention(*a))(q, k, v)
-  with attention.batched_forward():
-    batched = jax.jit(lambda *a: softmax_attention(*a))(q, k, v)
-    batched_jaxpr = str(jax.make_jaxpr(lambda *a: softmax_attention(*a))(q, k, v))
-  # Fresh functions each time: jax caches traces per function object.
-  looped_jaxpr = str(jax.make_jaxpr(lambda *a: softmax_attention(*a))(q, k, v))
-  assert "scan" in looped_jaxpr and "scan" not in batched_jaxpr
-  np.testing.assert_allclose(looped, batched, rtol=1e-6, atol=1e-6)
+  q, k, v, d_out = (jnp.asarray(rng.normal(size=(2, 3, 40, 16)), jnp.float32) for _ in range(4))
+  fresh = lambda: lambda *a: jax.vjp(softmax_attention, *a)[1](d_out)  # jax caches traces per function
+  looped = jax.jit(fresh())(q, k, v)
+  looped_jaxpr = str(jax.make_jaxpr(fresh())(q, k, v))
+  with attention.batched_heads():
+    batched = jax.jit(fresh())(q, k, v)
+    batched_jaxpr = str(jax.make_jaxpr(fresh())(q, k, v))
+  assert looped_jaxpr.count("scan") >= 2 and "scan" not in batched_jaxpr
+  for name, a, b in zip("qkv", looped, batched):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=f"d_{name}")
 
 
 def _planned_gradient_memory(layers: int, batch=1, heads=2, tokens=512, head_dim=32) -> int:
@@ -64,13 +73,14 @@ def _planned_gradient_memory(layers: int, batch=1, heads=2, tokens=512, head_dim
 
 def test_recomputed_weights_are_not_all_live_at_once():
   """Each layer's recomputed `[B, heads, N, N]` weights live only during its
-  own backward: four more layers add less than two such buffers to the plan.
-  Without the tie to d_out, XLA:CPU computed every layer's `q k^T` during the
-  forward and kept them all (four more layers: +5.3 buffers; 1.08 GB in the
-  ViT-S train step)."""
+  own backward: four more layers add 1.5 such buffers to the plan. Without
+  the ties to d_out, XLA:CPU computed every layer's `q k^T` during the forward
+  and kept them all (batched over heads: +5.3 buffers, 1.08 GB in the ViT-S
+  train step), or, per head, copied every layer's k and v into the loop's
+  layout there (+2.0 buffers)."""
   weights_bytes = 1 * 2 * 512 * 512 * 4
   growth = _planned_gradient_memory(6) - _planned_gradient_memory(2)
-  assert growth < 2 * weights_bytes, growth / weights_bytes
+  assert growth < 1.75 * weights_bytes, growth / weights_bytes
 
 
 def _split(qkv, heads):  # [B, N, 3 * width], laid out (3, heads, head_dim) -> 3 x [B, heads, N, head_dim]
@@ -125,10 +135,10 @@ def _planned_block_chain_memory(token_major: bool, layers=4, tokens=512, heads=4
 
 
 def test_token_attention_plans_less_memory_than_head_major():
-  """56 against 62 `[tokens, width]` buffers for 4 blocks here; without the
-  tie in its backward, XLA kept the forward's q and k as well, and the two
-  planned the same."""
+  """43 against 45 `[tokens, width]` buffers for 4 blocks here; without the
+  ties in the backward, XLA kept the forward's q and k as well, and the two
+  planned about the same (46 and 46)."""
   tokens_bytes = 512 * 128 * 4
   token_major = _planned_block_chain_memory(True)
   head_major = _planned_block_chain_memory(False)
-  assert token_major <= head_major - 4 * tokens_bytes, (token_major / tokens_bytes, head_major / tokens_bytes)
+  assert token_major <= head_major - tokens_bytes, (token_major / tokens_bytes, head_major / tokens_bytes)

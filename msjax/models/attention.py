@@ -14,11 +14,14 @@ on CPU than normalizing the weights: paired medians of 25 alternating runs,
 batch 1 and 2): on
 XLA:CPU `jax.nn.dot_product_attention` lowered to vmapped reductions that
 took half of the ViT-S forward (bench/xla_profile.py, docs/BENCHMARKS.md).
-On CPU the forward runs them one (image, head) at a time (`lax.map`): XLA fuses
-each head's products and softmax into one kernel, and one head's weights
-(7.5 MB at 1370 tokens) stay nearer the cache than all heads' (the ViT-S
-forward 8-16% faster on CPU, measured in one process against the batched
-form). The backward stays batched: mapped, it was no faster.
+On CPU the forward and the backward run one (image, head) at a time
+(`lax.map`): XLA fuses each head's products and softmax into one kernel, and
+one head's weights (7.5 MB at 1370 tokens) stay nearer the cache than all
+heads' (the ViT-S forward 8-16% faster on CPU, measured in one process
+against the batched form). The backward works on the transposed weights
+`[keys, queries]`, so that none of its four products contracts the weights'
+leading axis: one ViT-S layer's backward at 518x518, batch 2, took 77 ms
+against 193 ms batched (the train step 12% faster).
 
 The recomputation is tied to the incoming gradient (`recompute.after`): left
 free, XLA:CPU ran every layer's `q k^T` during the forward and kept all 12
@@ -48,22 +51,30 @@ def _logits(q, k):
 
 def _forward_dense(q, k, v):
   """(output `[B, heads, N, head_dim]`, log-sum-exp `[B, heads, N, 1]` float32)."""
-  logits = _logits(q, k)
+  return _softmax_products(_scaled(q), k, v)
+
+
+def _softmax_products(q, k, v):
+  """`_forward_dense` on a scaled q, any leading axes `[..., N, head_dim]`."""
+  logits = jnp.einsum("...qd,...kd->...qk", q, k, preferred_element_type=jnp.float32)
   peak = jnp.max(logits, axis=-1, keepdims=True)
   unnormalized = jnp.exp(logits - peak)
   total = jnp.sum(unnormalized, axis=-1, keepdims=True)
   # Normalized after the product: N x head_dim divides instead of N x N.
-  out = jnp.einsum("bhqk,bhkd->bhqd", unnormalized.astype(v.dtype), v,
+  out = jnp.einsum("...qk,...kd->...qd", unnormalized.astype(v.dtype), v,
                    preferred_element_type=jnp.float32)
   return (out / total).astype(v.dtype), peak + jnp.log(total)
 
 
 def _forward_per_head(q, k, v):
   """`_forward_dense` one (image, head) at a time: the `[N, N]` weights of
-  one head stay closer to the cache than those of all heads at once."""
+  one head stay closer to the cache than those of all heads at once. q is
+  scaled before the loop (a head's forward 5% faster than scaling it in
+  each iteration)."""
   b, h, n, d = q.shape
-  per_head = lambda x: x.reshape(b * h, 1, 1, n, x.shape[-1])
-  out, log_sum_exp = lax.map(lambda qkv: _forward_dense(*qkv), (per_head(q), per_head(k), per_head(v)))
+  per_head = lambda x: x.reshape(b * h, n, x.shape[-1])
+  out, log_sum_exp = lax.map(lambda qkv: _softmax_products(*qkv),
+                             (per_head(_scaled(q)), per_head(k), per_head(v)))
   return out.reshape(b, h, n, -1), log_sum_exp.reshape(b, h, n, 1)
 
 
@@ -78,10 +89,11 @@ def _forward(q, k, v, per_head_on_cpu: bool):
 
 
 @contextlib.contextmanager
-def batched_forward():
+def batched_heads():
   """Within it, functions traced afresh (jax caches traces per function
-  object) use the batched forward on CPU too: for XLA's cost analysis, which
-  counts a loop's body once (the arithmetic is the same)."""
+  object) run the attention batched over heads on CPU too, forward and
+  backward: what GPUs and TPUs run, and what XLA's cost analysis counts in
+  full (it counts a loop's body once; the arithmetic is the same)."""
   _PER_HEAD_ON_CPU[0] = False
   try:
     yield
@@ -134,15 +146,49 @@ def _attention_fwd(q, k, v, per_head_on_cpu):
 
 
 def _attention_bwd(per_head_on_cpu, residuals, d_out):
-  del per_head_on_cpu  # the backward is batched everywhere
-  return _gradients(*residuals, d_out)
+  return _gradients(*residuals, d_out, per_head_on_cpu)
 
 
-def _gradients(q, k, v, out, log_sum_exp, d_out):
-  """(d_q, d_k, d_v) `[B, heads, N, head_dim]`, recomputing the weights."""
+def _gradients(q, k, v, out, log_sum_exp, d_out, per_head_on_cpu: bool = True):
+  """(d_q, d_k, d_v) `[B, heads, N, head_dim]`, recomputing the weights: on
+  CPU one (image, head) at a time, elsewhere batched."""
   # Softmax's backward: sum_k weights * d_weights is sum_d out * d_out per query.
   row = jnp.sum(d_out.astype(jnp.float32) * out.astype(jnp.float32), axis=-1, keepdims=True)
-  q = recompute.after(q, d_out)  # else XLA:CPU computes every layer's q k^T in the forward
+  # Tied: else XLA:CPU computes every layer's q k^T in the forward, and on
+  # CPU copies k and v into the per-head loop's layout there.
+  q, k, v = (recompute.after(x, d_out) for x in (q, k, v))
+  cpu = _gradients_per_head if per_head_on_cpu else _gradients_dense
+  return lax.platform_dependent(q, k, v, log_sum_exp, row, d_out, cpu=cpu, default=_gradients_dense)
+
+
+def _gradients_per_head(q, k, v, log_sum_exp, row, d_out):
+  """`_gradients_dense` one (image, head) at a time, key-major: 2.5x faster on
+  XLA:CPU than batched over heads (one ViT-S layer's backward at 518x518,
+  batch 2: 77 against 193 ms). One head's `[N, N]` products (7.5 MB) stay
+  nearer the cache, and with the weights transposed d_v and d_k are plain
+  products, not ones that contract the weights' leading axis."""
+  b, h, n, d = q.shape
+  per_head = lambda x: x.reshape(b * h, n, x.shape[-1])
+  grads = lax.map(lambda args: _head_gradients(*args),
+                  tuple(map(per_head, (_scaled(q), k, v, log_sum_exp, row, d_out))))
+  d_q, d_k, d_v = (g.reshape(b, h, n, d) for g in grads)
+  return _scaled(d_q), d_k, d_v
+
+
+def _head_gradients(q, k, v, log_sum_exp, row, d_out):
+  """One head's gradients, q scaled, all `[N, head_dim]` (log_sum_exp and row
+  `[N, 1]`), from the transposed weights `[N_keys, N_queries]`; d_q unscaled."""
+  f32 = jnp.float32
+  weights_t = jnp.exp(jnp.einsum("kd,qd->kq", k, q, preferred_element_type=f32) - log_sum_exp.T)
+  d_v = jnp.einsum("kq,qd->kd", weights_t.astype(v.dtype), d_out)
+  d_weights_t = jnp.einsum("kd,qd->kq", v, d_out, preferred_element_type=f32)
+  d_logits_t = (weights_t * (d_weights_t - row.T)).astype(q.dtype)
+  d_q = jnp.einsum("kq,kd->qd", d_logits_t, k)
+  d_k = jnp.einsum("kq,qd->kd", d_logits_t, q)
+  return d_q, d_k, d_v
+
+
+def _gradients_dense(q, k, v, log_sum_exp, row, d_out):
   weights = jnp.exp(_logits(q, k) - log_sum_exp)  # [B, heads, N, N], float32
   d_v = jnp.einsum("bhqk,bhqd->bhkd", weights.astype(v.dtype), d_out)
   d_weights = jnp.einsum("bhqd,bhkd->bhqk", d_out, v, preferred_element_type=jnp.float32)
@@ -167,13 +213,11 @@ def _token_attention_fwd(qkv, heads, per_head_on_cpu):
 
 
 def _token_attention_bwd(heads, per_head_on_cpu, residuals, d_out):
-  del per_head_on_cpu  # the backward is batched everywhere
   qkv, out, log_sum_exp = residuals
-  # Tied, the split is not the forward's: XLA merged the two and kept the
-  # forward's q and k until the backward, besides qkv.
-  qkv = recompute.after(qkv, d_out)
+  # `_gradients` ties q, k and v to d_out, so the split is not the forward's:
+  # else XLA merged the two and kept the forward's q and k besides qkv.
   grads = _gradients(*_split_heads(qkv, heads), _unmerge_heads(out, heads), log_sum_exp,
-                     _unmerge_heads(d_out, heads))
+                     _unmerge_heads(d_out, heads), per_head_on_cpu)
   b, n, three_width = qkv.shape
   d_qkv = _merge_heads(jnp.stack(grads))  # [3, B, N, width]
   return (jnp.moveaxis(d_qkv, 0, 2).reshape(b, n, three_width),)
