@@ -56,7 +56,7 @@ def test_conv2d_value_and_gradients_match_xla(shape):
   dy = jnp.asarray(rng.normal(size=shape[:3] + (16,)), jnp.float32)
   padding = ((1, 1), (1, 1))
   if shape[0] == 2:  # make sure this case exercises the chunked kernel gradient
-    assert shape[1] * shape[2] >= conv.MIN_CHUNKS * conv._chunk_rows(shape[-1])
+    assert shape[1] * shape[2] >= conv.MIN_CHUNKS * conv._chunk_rows(3 * shape[-1])
   ours, ours_vjp = jax.vjp(lambda x, k: conv.conv2d(x, k, padding), x, kernel)
   theirs, theirs_vjp = jax.vjp(lambda x, k: xla_conv(x, k, padding), x, kernel)
   np.testing.assert_allclose(ours, theirs, rtol=0, atol=0)
@@ -92,7 +92,7 @@ def test_kernel_gradient_pads_x_in_the_backward():
   """Each layer keeps its input (one map); the kernel gradient's padded,
   flattened copy of it must wait for the backward. Untied from dy, XLA made
   every layer's copy during the forward: 4 more layers planned 8.5 more maps."""
-  assert 256 * 256 >= conv.MIN_CHUNKS * conv._chunk_rows(8)  # the chunked kernel gradient
+  assert 256 * 256 >= conv.MIN_CHUNKS * conv._chunk_rows(3 * 8)  # the chunked kernel gradient
   one_map = 256 * 256 * 8 * 4
   added = _planned_chain_gradient_memory(8) - _planned_chain_gradient_memory(4)
   assert added < 5.5 * one_map, added / one_map
@@ -125,7 +125,7 @@ def test_in_loop_uses_the_chunked_kernel_gradient_on_small_maps():
   x = jnp.asarray(rng.normal(size=(2, 6, 7, 4)), jnp.float32)
   kernel = jnp.asarray(rng.normal(size=(3, 3, 4, 5)), jnp.float32)
   dy = jnp.asarray(rng.normal(size=(2, 6, 7, 5)), jnp.float32)
-  assert 6 * 7 < conv.MIN_CHUNKS * conv._chunk_rows(4)
+  assert 6 * 7 < conv.MIN_CHUNKS * conv._chunk_rows(3 * 4)
   gradient = lambda in_loop: lambda x, k: jax.vjp(
       lambda x, k: conv.conv2d(x, k, ((1, 1), (1, 1)), in_loop), x, k)[1](dy)
   assert "scan" not in str(jax.make_jaxpr(gradient(False))(x, kernel))

@@ -13,10 +13,12 @@ The kernel gradient is a sum of shifted products,
 With both maps flattened channels-last (dy padded to x's padded width) a
 shift by (i, j) is a shift of the flattened row index by i * W_pad + j, so
 each tap is a `[rows, C_in]^T [rows, C_out]` matmul over contiguous rows: no
-transposes. The rows are taken a cache-sized chunk at a time, all taps per
-chunk: over the whole map, each tap would read all of x from memory, and on
-this machine memory, not arithmetic, was the limit. The forward and the
-input gradient stay XLA's: they run at the forward's speed.
+transposes. All taps are one matmul: x stacked over its kh row shifts times
+dy stacked over its kw column shifts (`kernel_gradient`). The rows are taken
+a cache-sized chunk at a time: over the whole map, the product would read
+its operands from memory, and on this machine memory, not arithmetic, was
+the limit. The forward and the input gradient stay XLA's: they run at the
+forward's speed.
 
 Only on CPU (`lax.platform_dependent`), and only for maps of at least
 `MIN_CHUNKS` chunks per image; elsewhere the kernel gradient is XLA's.
@@ -40,7 +42,7 @@ from jax import lax
 
 from msjax.models import recompute
 
-CHUNK_BYTES = 512 * 1024  # one chunk of x per kernel-gradient step: fits in L2 with its dy
+CHUNK_BYTES = 1024 * 1024  # one chunk of the stacked x per kernel-gradient step: in L2 with its dy
 MIN_CHUNKS = 4  # smaller maps (per image) keep XLA's kernel gradient
 Padding = tuple[tuple[int, int], tuple[int, int]]
 _NHWC = ("NHWC", "HWIO", "NHWC")
@@ -53,40 +55,48 @@ def _conv(x, kernel, padding: Padding):
 def kernel_gradient(x, dy, kernel_shape: Sequence[int], padding: Padding, chunk: int | None = None):
   """dK `[kh, kw, C_in, C_out]` (float32) of a stride-1 conv, from x
   `[B, H, W, C_in]` and the output gradient dy `[B, Ho, Wo, C_out]`, `chunk`
-  flattened rows of each image at a time (default: ~512 KB of x)."""
+  flattened rows of each image at a time (default: ~1 MB of the stacked x).
+
+  With x padded and flattened channels-last, and dy on the same padded grid,
+  a tap (i, j) pairs x's row r + i W_pad + j with dy's row r. Shifting dy by
+  j instead, it pairs x's row r + i W_pad with dy's row r - j: so x stacked
+  over its kh row shifts `[rows, kh C_in]` times dy stacked over its kw
+  shifts `[rows, kw C_out]` is one product whose `[kh C_in, kw C_out]` blocks
+  are all kh kw taps. One `[288, 96]`-output product (3x3, 32 channels) ran
+  at ~170 GFLOP/s here, nine `[32, 32]` ones at ~55."""
   kh, kw = kernel_shape[:2]
   b, c, d = x.shape[0], x.shape[-1], dy.shape[-1]
   xp = jnp.pad(x, ((0, 0), *padding, (0, 0)))
   hp, wp = xp.shape[1:3]
   ho, wo = dy.shape[1:3]
   rows = hp * wp  # per image: the batch stays its own axis, so it can stay sharded
-  shifts = [i * wp + j for i in range(kh) for j in range(kw)]
   # dy on the padded grid, zeros in the extra rows and columns: their products
-  # with whatever a shifted x holds there (the next row) vanish. Its last
-  # nonzero row is `rows - 1 - largest shift`, so its first `n` rows meet
-  # every shifted x without reading past the end.
-  n = rows - shifts[-1]
-  chunk = min(chunk or _chunk_rows(c), n)  # a map smaller than a chunk is one chunk
-  steps = -(-n // chunk)
+  # with whatever a shifted x holds there (the next row) vanish. Its first `n`
+  # rows are all that can be nonzero; shifted by up to kw - 1, they span `m`.
+  n = rows - (kh - 1) * wp - (kw - 1)
+  m = n + kw - 1
+  chunk = min(chunk or _chunk_rows(kh * c), m)  # a map smaller than a chunk is one chunk
+  steps = -(-m // chunk)
   dy_flat = jnp.pad(dy, ((0, 0), (0, hp - ho), (0, wp - wo), (0, 0))).reshape(b, rows, d)
-  dy_flat = jnp.pad(dy_flat[:, :n], ((0, 0), (0, steps * chunk - n), (0, 0)))
-  x_flat = jnp.pad(xp.reshape(b, rows, c), ((0, 0), (0, steps * chunk + shifts[-1] - rows), (0, 0)))
+  # Row k of dy_shifted is dy's row k - (kw - 1), zero before the first.
+  dy_shifted = jnp.pad(dy_flat[:, :n], ((0, 0), (kw - 1, steps * chunk - n), (0, 0)))
+  x_flat = jnp.pad(xp.reshape(b, rows, c), ((0, 0), (0, steps * chunk + (kh - 1) * wp - rows), (0, 0)))
   per_image = (((1,), (1,)), ((0,), (0,)))  # contract rows, batch over images
 
   def add_chunk(total, step):
-    xs = lax.dynamic_slice_in_dim(x_flat, step * chunk, chunk + shifts[-1], axis=1)
-    dys = lax.dynamic_slice_in_dim(dy_flat, step * chunk, chunk, axis=1)
-    taps = [lax.dot_general(xs[:, s:s + chunk], dys, per_image, preferred_element_type=jnp.float32)
-            for s in shifts]
-    return total + jnp.stack(taps, axis=1), None
+    xs = lax.dynamic_slice_in_dim(x_flat, step * chunk, chunk + (kh - 1) * wp, axis=1)
+    dys = lax.dynamic_slice_in_dim(dy_shifted, step * chunk, chunk + kw - 1, axis=1)
+    x_taps = jnp.concatenate([xs[:, i * wp:i * wp + chunk] for i in range(kh)], axis=-1)
+    dy_taps = jnp.concatenate([dys[:, kw - 1 - j:kw - 1 - j + chunk] for j in range(kw)], axis=-1)
+    return total + lax.dot_general(x_taps, dy_taps, per_image, preferred_element_type=jnp.float32), None
 
-  total, _ = lax.scan(add_chunk, jnp.zeros((b, kh * kw, c, d), jnp.float32), jnp.arange(steps))
-  return total.sum(0).reshape(kh, kw, c, d)
+  total, _ = lax.scan(add_chunk, jnp.zeros((b, kh * c, kw * d), jnp.float32), jnp.arange(steps))
+  return total.sum(0).reshape(kh, c, kw, d).transpose(0, 2, 1, 3)
 
 
-def _chunk_rows(channels: int) -> int:
-  """Rows per chunk: ~512 KB of x (a power of two, 512-8192 rows)."""
-  return int(np.clip(2 ** round(np.log2(CHUNK_BYTES / (4 * channels))), 512, 8192))
+def _chunk_rows(stacked_channels: int) -> int:
+  """Rows per chunk: ~1 MB of the stacked x (a power of two, 512-8192 rows)."""
+  return int(np.clip(2 ** round(np.log2(CHUNK_BYTES / (4 * stacked_channels))), 512, 8192))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
@@ -97,7 +107,7 @@ def conv2d(x, kernel, padding: Padding, in_loop: bool = False):
   `in_loop`: the conv runs inside a loop body (msjax/models/output_layers.py).
   There XLA:CPU ran its own kernel gradient 40-100x slower than at the top
   level (bench numbers in docs/BENCHMARKS.md), so the chunked one is used
-  for maps of any size."""
+  for maps of any size, the map (a band) as one chunk."""
   return _conv(x, kernel, padding)
 
 
@@ -120,14 +130,19 @@ def _conv2d_bwd(padding, in_loop, residuals, dy):
   x, kernel = residuals
   dx = input_gradient(dy, kernel, padding)
   xla_gradient = lambda x, dy: jax.vjp(lambda k: _conv(x, k, padding), kernel)[1](dy)[0]
-  if not in_loop and x.shape[1] * x.shape[2] < MIN_CHUNKS * _chunk_rows(x.shape[-1]):
+  if not in_loop and x.shape[1] * x.shape[2] < MIN_CHUNKS * _chunk_rows(kernel.shape[0] * x.shape[-1]):
     return dx, xla_gradient(x, dy)  # a small map: XLA's is as fast (bench/conv_grad.py)
+  # In a loop body the map is a band (output_layers.BAND_BYTES): as one chunk,
+  # the train step's bands took 0.23 s of kernel gradients against 0.45 s in
+  # ~1 MB chunks (an inner loop of small copies).
+  whole_map = (x.shape[1] + sum(padding[0])) * (x.shape[2] + sum(padding[1]))
   # Only XLA:CPU's kernel gradient is slow; GPUs and TPUs keep their own.
   # x tied to dy: else XLA pads and flattens x during the forward and keeps
   # that copy beside x until the backward (msjax/models/recompute.py).
   dk = lax.platform_dependent(
       x, dy,
-      cpu=lambda x, dy: kernel_gradient(recompute.after(x, dy), dy, kernel.shape, padding).astype(kernel.dtype),
+      cpu=lambda x, dy: kernel_gradient(recompute.after(x, dy), dy, kernel.shape, padding,
+                                        whole_map if in_loop else None).astype(kernel.dtype),
       default=xla_gradient)
   return dx, dk
 
