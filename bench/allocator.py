@@ -11,6 +11,13 @@ steps, then `--steps` timed ones. Allocators not installed are reported as
 such (Debian: `apt-get install libtcmalloc-minimal4 libjemalloc2`).
 
   python bench/allocator.py [--size 518] [--batch 2] [--steps 3] [--rounds 2]
+                            [--allocators glibc,tcmalloc,jemalloc]
+
+With `--allocators glibc` it is the train step of bench/train_step.py with
+each framework alone in its process. Beside PyTorch in one process (each
+msjax step right after a PyTorch one), msjax's step took 5.27-5.39 s
+against 4.85-4.96 s alone (session 6, /tmp script): the same ~300k page
+faults per step, but 0.85-0.98 s of system time against 0.47.
 """
 
 from __future__ import annotations
@@ -68,11 +75,20 @@ def main() -> int:
   parser.add_argument("--batch", type=int, default=2)
   parser.add_argument("--steps", type=int, default=3, help="timed steps per process")
   parser.add_argument("--rounds", type=int, default=2, help="processes per (framework, allocator)")
+  parser.add_argument("--allocators", default="glibc," + ",".join(LIBRARIES),
+                      help="comma-separated, from glibc," + ",".join(LIBRARIES))
   args = parser.parse_args()
+  chosen = args.allocators.split(",")
+  unknown = sorted(set(chosen) - {"glibc", *LIBRARIES})
+  if unknown:
+    raise SystemExit(f"bench/allocator.py: --allocators: unknown {', '.join(unknown)}; "
+                     f"expected some of glibc,{','.join(LIBRARIES)}")
 
-  allocators = {"glibc": None}
+  allocators = {"glibc": None} if "glibc" in chosen else {}
   missing = []
   for name, library in LIBRARIES.items():
+    if name not in chosen:
+      continue
     path = find_library(library)
     if path:
       allocators[name] = path
