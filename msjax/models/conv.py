@@ -62,8 +62,8 @@ def kernel_gradient(x, dy, kernel_shape: Sequence[int], padding: Padding, chunk:
   j instead, it pairs x's row r + i W_pad with dy's row r - j: so x stacked
   over its kh row shifts `[rows, kh C_in]` times dy stacked over its kw
   shifts `[rows, kw C_out]` is one product whose `[kh C_in, kw C_out]` blocks
-  are all kh kw taps. One `[288, 96]`-output product (3x3, 32 channels) ran
-  at ~170 GFLOP/s here, nine `[32, 32]` ones at ~55."""
+  are all kh kw taps. Products with a `[96, 96]` output (3x3, 32 channels in
+  and out) ran at 170-189 GFLOP/s here, nine with `[32, 32]` ones at ~55."""
   kh, kw = kernel_shape[:2]
   b, c, d = x.shape[0], x.shape[-1], dy.shape[-1]
   xp = jnp.pad(x, ((0, 0), *padding, (0, 0)))
