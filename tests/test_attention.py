@@ -17,18 +17,40 @@ def reference(q, k, v):  # [B, heads, N, head_dim]; jax's API is [B, N, heads, h
   return t(jax.nn.dot_product_attention(t(q), t(k), t(v)))
 
 
+def float64_reference(q, k, v, d_out):
+  """(output, (d_q, d_k, d_v)) of softmax attention in float64 NumPy, the
+  gradients written out: d_v = W^T d_out, d_S = W * (d_W - rowsum(W * d_W))."""
+  q, k, v, d_out = (np.asarray(x, np.float64) for x in (q, k, v, d_out))
+  scale = q.shape[-1] ** -0.5
+  logits = np.einsum("bhqd,bhkd->bhqk", q, k) * scale
+  weights = np.exp(logits - logits.max(-1, keepdims=True))
+  weights /= weights.sum(-1, keepdims=True)
+  d_weights = np.einsum("bhqd,bhkd->bhqk", d_out, v)
+  d_logits = weights * (d_weights - (weights * d_weights).sum(-1, keepdims=True))
+  return (np.einsum("bhqk,bhkd->bhqd", weights, v),
+          (np.einsum("bhqk,bhkd->bhqd", d_logits, k) * scale,
+           np.einsum("bhqk,bhqd->bhkd", d_logits, q) * scale,
+           np.einsum("bhqk,bhqd->bhkd", weights, d_out)))
+
+
 @pytest.mark.parametrize("per_head", [True, False], ids=["per_head", "batched"])
-@pytest.mark.parametrize("shape", [(2, 3, 17, 8), (1, 6, 50, 64)])
+@pytest.mark.parametrize("shape", [(2, 3, 17, 8), (1, 6, 50, 64), (1, 2, 1, 8)])
 def test_attention_value_and_gradients_match_jax(shape, per_head):
   """On CPU, per (image, head) as msjax runs it there, and batched over heads
-  as GPUs and TPUs run it."""
+  as GPUs and TPUs run it; against float64 and against
+  `jax.nn.dot_product_attention`, whose own float32 output is up to 1.1e-5
+  off float64 here (msjax's 4.5e-6)."""
   rng = np.random.default_rng(0)
   q, k, v, d_out = (jnp.asarray(rng.normal(size=shape) * 2, jnp.float32) for _ in range(4))
   with contextlib.nullcontext() if per_head else attention.batched_heads():
     ours, ours_vjp = jax.vjp(lambda *a: softmax_attention(*a), q, k, v)
     ours_grads = jax.jit(ours_vjp)(d_out)
+  exact, exact_grads = float64_reference(q, k, v, d_out)
+  np.testing.assert_allclose(ours, exact, rtol=1e-5, atol=1e-5)
+  for name, a, b in zip("qkv", ours_grads, exact_grads):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4, err_msg=f"d_{name} against float64")
   theirs, theirs_vjp = jax.vjp(reference, q, k, v)
-  np.testing.assert_allclose(ours, theirs, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(ours, theirs, rtol=1e-5, atol=3e-5)
   for name, a, b in zip("qkv", ours_grads, theirs_vjp(d_out)):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4, err_msg=f"d_{name}")
 
