@@ -6,7 +6,13 @@ bfloat16, and in bfloat16 accumulating into float32
 in JAX; PyTorch's float32 and bfloat16 matmuls beside them. All sides
 alternate, medians of `--runs`; prints one JSON object with GFLOP/s.
 
-  python bench/matmul.py [--side 2048] [--runs 7]
+A side whose warm-up call takes over `--slow-s` seconds is timed once: on a
+CPU without bfloat16 instructions (AVX2 only, as the AMD EPYC 7002 this
+ran on on 2026-12-18) PyTorch's bfloat16 matmul ran at 0.7 GFLOP/s, ~25 s
+a call at 2048, and seven runs of it took most of `make bench`'s 15 minutes.
+`runs_per_side` says how many each side got.
+
+  python bench/matmul.py [--side 2048] [--runs 7] [--slow-s 2]
 """
 
 from __future__ import annotations
@@ -28,6 +34,8 @@ def main():
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--side", type=int, default=2048)
   parser.add_argument("--runs", type=int, default=7)
+  parser.add_argument("--slow-s", type=float, default=2.0,
+                      help="a side whose warm-up call takes longer is timed once")
   args = parser.parse_args()
   n = args.side
   a = np.random.default_rng(0).normal(size=(n, n)).astype(np.float32)
@@ -43,14 +51,18 @@ def main():
   calls["torch_float32"] = lambda: torch.mm(t32, t32)
   calls["torch_bfloat16"] = lambda: torch.mm(t16, t16)
   with torch.no_grad():
-    for call in calls.values():
+    runs = {}
+    for name, call in calls.items():
+      tic = time.perf_counter()
       call()
+      runs[name] = args.runs if time.perf_counter() - tic <= args.slow_s else 1
     times = {name: [] for name in calls}
-    for _ in range(args.runs):
+    for i in range(args.runs):
       for name, call in calls.items():
-        tic = time.perf_counter()
-        call()
-        times[name].append(time.perf_counter() - tic)
+        if i < runs[name]:
+          tic = time.perf_counter()
+          call()
+          times[name].append(time.perf_counter() - tic)
   gflops = {name: 2 * n ** 3 / statistics.median(t) / 1e9 for name, t in times.items()}
   # How far each rounds: the largest difference from a float64 product, over its largest entry.
   exact = a.astype(np.float64) @ a.astype(np.float64)
@@ -60,7 +72,7 @@ def main():
   error = {name: float(np.abs(np.asarray(out, np.float64) - exact).max() / np.abs(exact).max())
            for name, out in outputs.items()}
   print(json.dumps({
-      "benchmark": "matmul", "side": n, "runs": args.runs, "gflop_s": gflops,
+      "benchmark": "matmul", "side": n, "runs": args.runs, "runs_per_side": runs, "gflop_s": gflops,
       "times_s": times, "max_error_over_max_entry": error,
       "versions": {"jax": jax.__version__, "torch": torch.__version__},
       "machine": {"cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
