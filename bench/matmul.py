@@ -6,11 +6,12 @@ bfloat16, and in bfloat16 accumulating into float32
 in JAX; PyTorch's float32 and bfloat16 matmuls beside them. All sides
 alternate, medians of `--runs`; prints one JSON object with GFLOP/s.
 
-A side whose warm-up call takes over `--slow-s` seconds is timed once: on a
-CPU without bfloat16 instructions (AVX2 only, as the AMD EPYC 7002 this
-ran on on 2026-12-18) PyTorch's bfloat16 matmul ran at 0.7 GFLOP/s, ~25 s
-a call at 2048, and seven runs of it took most of `make bench`'s 15 minutes.
-`runs_per_side` says how many each side got.
+A side whose warm-up call takes over `--slow-s` seconds is timed by that
+call alone: on a CPU without bfloat16 instructions (AVX2 only, as the AMD
+EPYC 7002 this ran on on 2026-12-18) PyTorch's bfloat16 matmul ran at
+0.3-0.7 GFLOP/s, up to a minute a call at 2048, and eight calls of it took
+most of `make bench`'s 15 minutes. `runs_per_side` says how many calls
+each side's median is over.
 
   python bench/matmul.py [--side 2048] [--runs 7] [--slow-s 2]
 """
@@ -51,18 +52,20 @@ def main():
   calls["torch_float32"] = lambda: torch.mm(t32, t32)
   calls["torch_bfloat16"] = lambda: torch.mm(t16, t16)
   with torch.no_grad():
-    runs = {}
+    warm_up = {}
     for name, call in calls.items():
       tic = time.perf_counter()
       call()
-      runs[name] = args.runs if time.perf_counter() - tic <= args.slow_s else 1
-    times = {name: [] for name in calls}
-    for i in range(args.runs):
+      warm_up[name] = time.perf_counter() - tic
+    slow = {name for name, seconds in warm_up.items() if seconds > args.slow_s}
+    times = {name: [warm_up[name]] if name in slow else [] for name in calls}
+    for _ in range(args.runs):
       for name, call in calls.items():
-        if i < runs[name]:
+        if name not in slow:
           tic = time.perf_counter()
           call()
           times[name].append(time.perf_counter() - tic)
+    runs = {name: len(samples) for name, samples in times.items()}
   gflops = {name: 2 * n ** 3 / statistics.median(t) / 1e9 for name, t in times.items()}
   # How far each rounds: the largest difference from a float64 product, over its largest entry.
   exact = a.astype(np.float64) @ a.astype(np.float64)

@@ -8,8 +8,8 @@ sides), the
 msjax-only sweeps over resolution (392, 518, 728; batch 1) and batch (1, 2, 4;
 518), the per-op profile of the one-anchor forward (bench/xla_profile.py), the
 DPT heads' conv gradients (bench/conv_grad.py), matmul throughput by dtype
-(bench/matmul.py), the train step against PyTorch (bench/train_step.py), the
-data pipeline (bench/data.py) and the GPU script (bench/gpu.py: "not
+(bench/matmul.py), the train step against PyTorch (bench/train_step.py), its
+PyTorch side's per-op profile (bench/torch_profile.py), the data pipeline (bench/data.py) and the GPU script (bench/gpu.py: "not
 measured" without one). Not here, as it takes ~16 minutes of fresh
 processes: the allocator comparison (bench/allocator.py).
 `--quick` lowers the run counts (a smoke test, not numbers to publish).
@@ -43,6 +43,7 @@ def jobs(quick: bool) -> list[tuple[str, list[str]]]:
              ("conv_grad", ["conv_grad.py", "--runs", "2" if quick else "5"]),
              ("matmul", ["matmul.py", "--runs", "2" if quick else "7"]),
              ("train_step", ["train_step.py", "--rounds", "2" if quick else "5"]),
+             ("torch_profile_train_518_b2", ["torch_profile.py"]),
              ("data", ["data.py", "--seconds", "2" if quick else "3"]),
              ("gpu", ["gpu.py"])])
 
@@ -69,7 +70,7 @@ def main() -> int:
     with open(os.path.join(args.out, f"{name}.json"), "w") as f:
       json.dump(result, f, indent=1)
     summary = result.get("ratio_over_torch") or result.get("msjax_speedup") or result.get("median_s") \
-        or result.get("gflop_s") \
+        or result.get("gflop_s") or result.get("wall_s") \
         or result.get("reason") or ""
     print(f"{name}: {wall:.0f} s, {json.dumps(summary)}", flush=True)
     if proc.returncode not in (0, 2):
