@@ -1,7 +1,9 @@
-"""Two settings of one msjax module attribute, the train step under each, in one process.
+"""Two settings of one msjax module attribute or XLA option, the train step under each, in one process.
 
   .venv/bin/python bench/ab_setting.py msjax.models.conv.MIN_CHUNKS 4 1
                                        [--rounds 12] [--size 518] [--batch 2]
+  .venv/bin/python bench/ab_setting.py xla:xla_cpu_experimental_ynn_fusion_type \
+                                       default LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT
 
 Sets the attribute to the first value and compiles bench/train_step.py's msjax
 step, then does the same with the second value. Between the builds it calls
@@ -14,6 +16,13 @@ Paired steps see the same machine state. On the noisy 2-core VM of
 median paired difference of two identical programs was 0.7 ms there, where
 fresh processes timed one after another differed by several percent.
 
+An `xla:NAME` setting is an XLA debug option passed to the compiler, its
+values the option's text (`XLA_FLAGS` is read once per process; compiler
+options are per program). `default` passes none: the step keeps the options
+msjax's jit gives it (`msjax.xla_options`), and a value replaces msjax's for
+that option. XLA's own default of `xla_cpu_experimental_ynn_fusion_type` is
+LIBRARY_FUSION_TYPE_REDUCE,LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT,LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION.
+
 Only attributes read when the step is traced can change anything: module
 constants read inside functions, not default arguments. `same_program` in
 the output says whether the two compiled programs were the same text. If
@@ -24,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import hashlib
 import importlib
 import json
@@ -35,52 +45,86 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
+def _module_setting(attribute, a, b):
+  """(module, attribute name, {"a": value, "b": value}) for module.path.NAME."""
+  module_name, _, name = attribute.rpartition(".")
+  try:
+    module = importlib.import_module(module_name)
+  except ImportError as error:
+    raise SystemExit(f"bench/ab_setting.py: {attribute}: cannot import {module_name!r} ({error})")
+  if not hasattr(module, name):
+    raise SystemExit(f"bench/ab_setting.py: {attribute}: {module_name} has no attribute {name!r}")
+  values = {}
+  for label, text in (("a", a), ("b", b)):
+    try:
+      values[label] = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+      raise SystemExit(f"bench/ab_setting.py: value {text!r} of {label}: not a Python literal")
+  return module, name, values
+
+
+def _option_value(text: str):
+  """An XLA option's value: a bool or an integer where the text is one, else the text."""
+  if text.lower() in ("true", "false"):
+    return text.lower() == "true"
+  return int(text) if text.lstrip("-").isdigit() else text
+
+
+@contextlib.contextmanager
+def _set(setting):
+  """Sets (module, name, value) for the duration; None sets nothing."""
+  if setting is None:
+    yield
+    return
+  module, name, value = setting
+  original = getattr(module, name)
+  setattr(module, name, value)
+  try:
+    yield
+  finally:
+    setattr(module, name, original)
+
+
 def main() -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  parser.add_argument("attribute", help="module.path.NAME, e.g. msjax.models.conv.MIN_CHUNKS")
-  parser.add_argument("a", help="the first value (a Python literal)")
+  parser.add_argument("attribute", help="module.path.NAME (e.g. msjax.models.conv.MIN_CHUNKS) or xla:OPTION")
+  parser.add_argument("a", help="the first value: a Python literal, or for xla: the option's text or default")
   parser.add_argument("b", help="the second value")
   parser.add_argument("--rounds", type=int, default=12, help="timed pairs of steps")
   parser.add_argument("--size", type=int, default=518)
   parser.add_argument("--batch", type=int, default=2)
   args = parser.parse_args()
 
-  module_name, _, name = args.attribute.rpartition(".")
-  try:
-    module = importlib.import_module(module_name)
-  except ImportError as error:
-    raise SystemExit(f"bench/ab_setting.py: {args.attribute}: cannot import {module_name!r} ({error})")
-  if not hasattr(module, name):
-    raise SystemExit(f"bench/ab_setting.py: {args.attribute}: {module_name} has no attribute {name!r}")
-  values = {}
-  for label, text in (("a", args.a), ("b", args.b)):
-    try:
-      values[label] = ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-      raise SystemExit(f"bench/ab_setting.py: value {text!r} of {label}: not a Python literal")
-
   import jax
 
   import train_step  # bench/train_step.py: the step it times against PyTorch
 
-  original = getattr(module, name)
+  if args.attribute.startswith("xla:"):
+    option = args.attribute[len("xla:"):]
+    values = {"a": _option_value(args.a), "b": _option_value(args.b)}
+    builds = {label: ({} if value == "default" else {option: value}, None) for label, value in values.items()}
+  else:
+    module, name, values = _module_setting(args.attribute, args.a, args.b)
+    builds = {label: ({}, (module, name, value)) for label, value in values.items()}
+
   runs, programs = {}, {}
-  try:
-    for label, value in values.items():
-      setattr(module, name, value)
+  for label, (compiler_options, setting) in builds.items():
+    with _set(setting):
       jax.clear_caches()
       step, state, batch = train_step.msjax_program(args.size, args.batch)
-      compiled = step.lower(state, batch).compile()
-      programs[label] = hashlib.sha256(compiled.as_text().encode()).hexdigest()[:16]
-      holder = {"state": state}
+      try:
+        compiled = step.lower(state, batch).compile(compiler_options=compiler_options)
+      except Exception as error:  # XLA reports a bad option as a generic error
+        raise SystemExit(f"bench/ab_setting.py: {args.attribute} = {values[label]!r}: "
+                         f"{str(error).splitlines()[0]}")
+    programs[label] = hashlib.sha256(compiled.as_text().encode()).hexdigest()[:16]
+    holder = {"state": state}
 
-      def run(compiled=compiled, holder=holder, batch=batch):
-        holder["state"], metrics = compiled(holder["state"], batch)
-        jax.block_until_ready(metrics["loss"])
+    def run(compiled=compiled, holder=holder, batch=batch):
+      holder["state"], metrics = compiled(holder["state"], batch)
+      jax.block_until_ready(metrics["loss"])
 
-      runs[label] = run
-  finally:
-    setattr(module, name, original)
+    runs[label] = run
   for run in runs.values():
     run()
     run()
