@@ -7,7 +7,9 @@ Each side computes, for x `[B, H, W, C_in]` and a 3x3 kernel (padding 1) or a
 1x1 kernel, the forward and both gradients (input and kernel) of
 `conv(relu(x))`, the ViT-S DPT heads' pattern at their resolutions for a
 518x518 input; `kernel_only` rows time the kernel gradient alone. msjax's
-side is `msjax.models.conv.convolve`, what the heads run. msjax and XLA are jitted; PyTorch is
+side is `msjax.models.conv.convolve`, what the heads run, compiled with msjax's CPU
+options (`msjax.xla_options`: convolutions XLA's own, not YNNPACK's) as the
+train step is; the `xla` side is `lax.conv_general_dilated` under XLA's defaults. PyTorch is
 eager, `torch.ops.aten.convolution_backward` for the kernel gradient alone.
 Prints one JSON object: medians of `--runs` runs after one warm-up, each
 side's time over PyTorch's, and the largest kernel-gradient difference
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import functools
 import json
 import os
 import platform
@@ -32,6 +35,7 @@ import torch
 from jax import lax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from msjax import xla_options  # noqa: E402
 from msjax.models import conv  # noqa: E402
 
 # (H = W, C_in, C_out, kernel side): 3x3 output_conv2_0 at 518, output_conv1 at
@@ -51,9 +55,10 @@ def msjax_conv(x, kernel):
   return conv.convolve(x, kernel, ((pad, pad), (pad, pad)))
 
 
-def jax_sides(conv_fn):
-  both = jax.jit(lambda x, k, dy: jax.vjp(lambda x_, k_: conv_fn(jax.nn.relu(x_), k_), x, k)[1](dy))
-  kernel_only = jax.jit(lambda x, k, dy: jax.vjp(lambda k_: conv_fn(x, k_), k)[1](dy)[0])
+def jax_sides(conv_fn, compiler_options=None):
+  jit = functools.partial(jax.jit, compiler_options=compiler_options)
+  both = jit(lambda x, k, dy: jax.vjp(lambda x_, k_: conv_fn(jax.nn.relu(x_), k_), x, k)[1](dy))
+  kernel_only = jit(lambda x, k, dy: jax.vjp(lambda k_: conv_fn(x, k_), k)[1](dy)[0])
   return both, kernel_only
 
 
@@ -70,7 +75,7 @@ def main() -> int:
   args = parser.parse_args()
   torch.set_num_threads(os.cpu_count())
   xla_both, xla_kernel = jax_sides(xla_conv)
-  ours_both, ours_kernel = jax_sides(msjax_conv)
+  ours_both, ours_kernel = jax_sides(msjax_conv, xla_options.compiler_options())
   rows = []
   for size, c_in, c_out, side in SHAPES:
     rng = np.random.default_rng(0)

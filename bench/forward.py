@@ -12,7 +12,8 @@ near head for all 8 anchors, the far head for the largest); `metric_solver_bf16`
 layers on bfloat16 inputs, float32 accumulation: AMX on CPUs that have it).
 float32 on the default JAX device and on PyTorch's CPU. Each timed run is one forward of a fixed batch (msjax: jitted,
 compiled during warm-up, timed to `block_until_ready`; torch: `no_grad`, eval
-mode). Prints one JSON object with the medians and all times, each side over
+mode; msjax's programs are compiled with msjax's CPU options,
+`msjax.xla_options`, as its predictors are). Prints one JSON object with the medians and all times, each side over
 torch, the largest one_head-vs-torch difference, XLA's FLOP count of each
 msjax program with the GFLOP/s it achieved, a float32 matmul's GFLOP/s
 measured in the same run (the peak to compare with), the versions and the
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import functools
 import json
 import os
 import platform
@@ -37,6 +39,7 @@ import torch
 import transformers
 from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
 
+from msjax import xla_options
 from msjax.convert import dav2
 from msjax.models import ANCHORS, ENCODERS, HEADS, attention, build_model, output_layers
 
@@ -111,7 +114,8 @@ def main():
   params, config = dav2.params_from_hf(reference.state_dict(), relative=False, max_depth=20)
   # transformers resizes position embeddings without DINOv2's offset.
   model = build_model(dict(config, interpolate_offset=0.0))
-  forward = jax.jit(lambda p, x: model.apply({"params": p}, x)["depth"])
+  jit = functools.partial(jax.jit, compiler_options=xla_options.compiler_options())
+  forward = jit(lambda p, x: model.apply({"params": p}, x)["depth"])
   params = jax.device_put(flax.core.freeze(params))
   solver_params, solver_config = dav2.metric_solver_from_dav2(params, config, anchors=ANCHORS)
   solver = build_model(solver_config)
@@ -120,15 +124,15 @@ def main():
   near_far = lambda out: (out["near"], out["mask_logit"], out["far"])
   programs = {
       "one_head": (forward, params),
-      "metric_solver": (jax.jit(lambda p, x: near_far(solver.apply(
+      "metric_solver": (jit(lambda p, x: near_far(solver.apply(
           {"params": p}, x, jnp.full((x.shape[0],), 3, jnp.int32)))), solver_params),
-      "multi_anchor": (jax.jit(lambda p, x: near_far(solver.apply(
+      "multi_anchor": (jit(lambda p, x: near_far(solver.apply(
           {"params": p}, x, method="multi_anchor"))), solver_params),
-      "auto": (jax.jit(lambda p, x: near_far(solver.apply(
+      "auto": (jit(lambda p, x: near_far(solver.apply(
           {"params": p}, x, method="auto_heads"))), solver_params),
-      "metric_solver_bf16": (jax.jit(lambda p, x: near_far(solver_bf16.apply(
+      "metric_solver_bf16": (jit(lambda p, x: near_far(solver_bf16.apply(
           {"params": p}, x, jnp.full((x.shape[0],), 3, jnp.int32)))), solver_params),
-      "auto_bf16": (jax.jit(lambda p, x: near_far(solver_bf16.apply(
+      "auto_bf16": (jit(lambda p, x: near_far(solver_bf16.apply(
           {"params": p}, x, method="auto_heads"))), solver_params),
   }
 

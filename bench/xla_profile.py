@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import glob
 import json
 import os
@@ -36,7 +37,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from msjax import models  # noqa: E402
+from msjax import models, xla_options  # noqa: E402
 
 # (part, regular expression on the op's source path), first match wins.
 PARTS = (
@@ -73,10 +74,11 @@ def program(name: str, encoder: str, size: int, batch: int):
   model = models.build_model(config)
   params = models.init_params(config, jax.random.key(0))
   images = jnp.asarray(np.random.default_rng(0).normal(size=(batch, size, size, 3)), jnp.float32)
+  jit = functools.partial(jax.jit, compiler_options=xla_options.compiler_options())  # as msjax's predictors
   if name == "forward":
-    fn = jax.jit(lambda p, x: model.apply({"params": p}, x, jnp.full((x.shape[0],), 3, jnp.int32)))
+    fn = jit(lambda p, x: model.apply({"params": p}, x, jnp.full((x.shape[0],), 3, jnp.int32)))
   elif name == "auto":
-    fn = jax.jit(lambda p, x: model.apply({"params": p}, x, method="auto_heads"))
+    fn = jit(lambda p, x: model.apply({"params": p}, x, method="auto_heads"))
   else:
     raise SystemExit(f"bench/xla_profile.py: --program {name!r}: expected forward, auto or train")
   return fn, (params, images)

@@ -33,7 +33,7 @@ from typing import Iterable, Sequence
 import jax
 import numpy as np
 
-from msjax import demo_figures, viz
+from msjax import demo_figures, viz, xla_options
 from msjax.data import synthetic
 from msjax.data.sources import get_source
 from msjax.evaluate import protocols
@@ -105,7 +105,8 @@ class NearMask:
       logit = layers.resize_bilinear(logit[..., None], out_size, align_corners=True)[..., 0]
       return jax.nn.sigmoid(logit)
 
-    self._probability = jax.jit(probability, static_argnames="out_size")
+    self._probability = jax.jit(probability, static_argnames="out_size",
+                                compiler_options=xla_options.compiler_options())
 
   def __call__(self, image: np.ndarray, anchor: float) -> np.ndarray:
     mode, index = self.predictor.anchor_mode(anchor)

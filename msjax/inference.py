@@ -44,6 +44,7 @@ import numpy as np
 from msjax import checkpoint
 from msjax import models
 from msjax import representation
+from msjax import xla_options
 from msjax.models import layers
 
 PATCH = 14
@@ -102,8 +103,9 @@ class _DepthFunction:
     self.k, self.eps, self.truncated, self.hard_fusion = k, eps, truncated, hard_fusion
     # Two stages: the network compiles once per network input size (few: multiples
     # of 14), the cheap resize and fusion once per image size.
-    self.network = jax.jit(self._network, static_argnames=("mode", "flip"))
-    self.depth = jax.jit(self._depth, static_argnames=("out_size", "mode", "flip"))
+    options = xla_options.compiler_options()
+    self.network = jax.jit(self._network, static_argnames=("mode", "flip"), compiler_options=options)
+    self.depth = jax.jit(self._depth, static_argnames=("out_size", "mode", "flip"), compiler_options=options)
 
   def __call__(self, params, x, anchor_idx, *, out_size: tuple[int, int], mode: str, flip: bool):
     """x float32 [B, h, w, 3] in [0, 1], anchor_idx int32 [B or 2B] -> depth float32 [B, *out_size]."""

@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from msjax import xla_options
 from msjax.models.dpt import HIDDEN_FEATURES
 from msjax.models.layers import normalize_images
 from msjax.models.matmul import MATMUL_DTYPES
@@ -81,8 +82,7 @@ def init_params(model_config, rng, image_size=(14, 14)):
   """
   args = _init_args(model_config, image_size)
   init = jax.jit(build_model(model_config).init).lower(rng, *args)
-  options = {"xla_backend_optimization_level": 0} if jax.default_backend() == "cpu" else None
-  return init.compile(compiler_options=options)(rng, *args)["params"]
+  return init.compile(compiler_options=xla_options.fast_compile_options())(rng, *args)["params"]
 
 
 def count_params(model_config) -> int:

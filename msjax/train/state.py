@@ -10,10 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import logging
 
-from msjax import checkpoint, parallel
-
-
-CPU_FAST_COMPILE = {"xla_backend_optimization_level": 0}
+from msjax import checkpoint, parallel, xla_options
 
 
 @flax.struct.dataclass
@@ -78,9 +75,7 @@ def create_train_state(model, model_config, optimizer, mesh, *, seed: int, image
                                       min_size_to_shard=min_size_to_shard)
   init = jax.jit(_init_fn(model, model_config, optimizer, image_size), out_shardings=shardings)
   keys = _keys(seed)
-  # On CPU, XLA's LLVM optimizations triple the compile time of the (run once)
-  # random initializers and buy nothing.
-  options = CPU_FAST_COMPILE if jax.default_backend() == "cpu" else None
+  options = xla_options.fast_compile_options(xla_options.mesh_platform(mesh))  # it runs once
   return init.lower(*keys).compile(compiler_options=options)(*keys), shardings
 
 

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from msjax import losses, parallel, representation
+from msjax import losses, parallel, representation, xla_options
 from msjax.models.layers import normalize_images
 from msjax.train.state import TrainState
 
@@ -116,6 +116,7 @@ def jit_train_step(train_step: Callable, mesh, state_shardings: TrainState) -> C
       in_shardings=(state_shardings, parallel.batch_sharding(mesh)),
       out_shardings=(state_shardings, parallel.replicated(mesh)),
       donate_argnums=(0,),
+      compiler_options=xla_options.compiler_options(xla_options.mesh_platform(mesh)),
   )
 
 
@@ -149,4 +150,5 @@ def make_eval_step(model, model_config, loss_config, mesh, params_shardings,
       return model.apply({"params": params}, normalize_images(images))["depth"]
 
   return jax.jit(predict, in_shardings=(params_shardings, parallel.batch_sharding(mesh)),
-                 out_shardings=parallel.replicated(mesh))
+                 out_shardings=parallel.replicated(mesh),
+                 compiler_options=xla_options.compiler_options(xla_options.mesh_platform(mesh)))
