@@ -14,6 +14,10 @@ the Flax module path of its source (`compiled.as_text()` metadata), so the
 time per op adds up by part: encoder attention, MLP, LayerNorm, ...; DPT
 reassemble, fusion blocks, output convolutions, resizes. Prints one JSON
 object: the traced op time per run, the wall time per run, and the shares.
+
+XLA's own convolutions emit no trace event (jaxlib 0.10.2), only YNNPACK's
+do; msjax's CPU options (`msjax.xla_options`) leave the heads' 3x3 convs to
+XLA, so their time is in the wall time and in no part (`convolution` near 0).
 """
 
 from __future__ import annotations
@@ -169,7 +173,9 @@ def main() -> int:
   result = dict(
       benchmark="profile", program=args.program, encoder=args.encoder, input=[args.batch, args.size, args.size, 3],
       wall_s_per_run=round(wall, 4), traced_op_s_per_run=round(total, 4),
-      note="op times are summed over threads; XLA runs independent ops concurrently, so they can exceed the wall time",
+      note="op times are summed over threads; XLA runs independent ops concurrently, so they can exceed the "
+           "wall time; XLA's own convolutions (msjax's heads' 3x3 convs on CPU) emit no trace event and are "
+           "in no part",
       by_part=share(parts), by_op_kind=share(kinds),
       top_ops=[dict(op=op, s=round(s, 4), share=round(s / total, 3), source=sources.get(op, ""))
                for op, s in per_op.most_common(args.top)],

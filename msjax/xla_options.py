@@ -15,9 +15,17 @@ The options go to each jit (`compiler_options`), not into XLA_FLAGS: that is
 the user's, read once per process, before msjax could change it. Only on
 CPU; elsewhere there are none. A user's own jit around `model.apply` gets
 XLA's defaults unless it passes `compiler_options=xla_options.compiler_options()`
-too. jax accepts compiler
-options only on the outermost jit, so msjax's jitted functions (the train and
-eval steps, the predictors) are not for calling inside another jit.
+too, or the process runs with
+`XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=-individual_convolution`
+(the same set). jax accepts compiler options only on the outermost jit, so
+msjax's jitted functions (the train and eval steps, the predictors) are not
+for calling inside another jit.
+
+With YNNPACK's reductions off too, the train step was 7% slower (11.02 s
+against 10.30 s), so they stay. A YNNPACK reduction can still take in the
+convolution it reduces (tests/test_xla_options.py). Measured on the EPYC
+only; on the Intel Xeon of the earlier benchmarks it was not
+(docs/BENCHMARKS.md).
 """
 
 from __future__ import annotations
