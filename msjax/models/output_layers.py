@@ -36,7 +36,9 @@ from jax import lax
 from msjax.models import conv, layers
 
 # One band of the full-resolution map, per image: ~58 rows at 518 (C = 32).
-# 2-16 MiB took the same time (bench numbers in docs/BENCHMARKS.md).
+# 2-16 MiB took the same time on the Xeon (docs/BENCHMARKS.md); on the EPYC,
+# with XLA's own convs (msjax.xla_options), the train step took 1.04x with
+# 1 MiB and 1.00x with 16 MiB (bench/ab_setting.py, 8 pairs each).
 BAND_BYTES = 4 * 1024 * 1024
 
 
@@ -83,9 +85,11 @@ def interpolation_windows(in_rows: int, out_rows: int, out_starts: np.ndarray, r
   return Windows(np.stack([w[:, s:s + span] for w, s in zip(windows, starts)]), starts)
 
 
-def plan(in_rows: int, stages: Sequence[Stage], row_bytes: int, band_bytes: int = BAND_BYTES):
-  """Bands of about `band_bytes` of the last stage (`row_bytes` per upsampled
-  row of one image): (rows per band, one Windows per stage, first to last)."""
+def plan(in_rows: int, stages: Sequence[Stage], row_bytes: int, band_bytes: int | None = None):
+  """Bands of about `band_bytes` (default `BAND_BYTES`, read when called) of the
+  last stage (`row_bytes` per upsampled row of one image): (rows per band, one
+  Windows per stage, first to last)."""
+  band_bytes = BAND_BYTES if band_bytes is None else band_bytes
   out_rows = stages[-1].size[0]
   count = int(np.clip(-(-out_rows * row_bytes // band_bytes), 1, out_rows))
   rows = -(-out_rows // count)
@@ -111,7 +115,7 @@ def _band(x_rows, interpolations, weights, stages, column_taps):
   return jnp.einsum("brwc,cn->brwn", x_rows, out_kernel) + out_bias
 
 
-def output_layers(x, stages: Sequence[Stage], convs, outputs, band_bytes: int = BAND_BYTES):
+def output_layers(x, stages: Sequence[Stage], convs, outputs, band_bytes: int | None = None):
   """x `[B, h, w, C]` -> `[B, H, W, n]`, (H, W) the last stage's size: each
   stage with its conv in `convs` (kernel `[3, 3, C_in, C_out]`, bias
   `[C_out]`), then a 1x1 conv with `outputs` = (kernel `[C_last, n]`, bias `[n]`)."""
