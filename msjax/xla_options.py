@@ -8,8 +8,8 @@ a 2-core AMD EPYC (Zen 2). msjax keeps YNNPACK for dots and reductions and
 leaves convolutions to XLA: on that machine the ViT-S train step at 518x518,
 batch 2, took 10.57 s against 11.05 s with XLA's defaults, the one-anchor
 forward 1.43-1.45 s against 1.52-1.59 s and the 8-anchor `auto_heads`
-forward 2.97 s against 3.41 s (one process, alternating,
-`bench/ab_setting.py`; docs/BENCHMARKS.md).
+forward 2.97 s against 3.41 s (both programs compiled in one process and
+timed alternately; docs/BENCHMARKS.md).
 
 The options go to each jit (`compiler_options`), not into XLA_FLAGS: that is
 the user's, read once per process, before msjax could change it. Only on
