@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from msjax.kernels import attention as cpu_attention
 from msjax.models import recompute
 
 
@@ -207,9 +208,21 @@ def _token_attention(qkv, heads, per_head_on_cpu):
 
 
 def _token_attention_fwd(qkv, heads, per_head_on_cpu):
-  out, log_sum_exp = _forward(*_split_heads(qkv, heads), per_head_on_cpu)
-  out = _merge_heads(out)
+  out, log_sum_exp = _token_forward(qkv, heads, per_head_on_cpu)
   return out, (qkv, out, log_sum_exp)
+
+
+def _token_forward(qkv, heads, per_head_on_cpu):
+  """(out `[B, N, width]`, log-sum-exp `[B, heads, N, 1]`): on CPU msjax's
+  kernel where it runs (msjax/kernels/attention_cpu.cc: one ViT-S layer's
+  forward at 518x518 1.5x faster than XLA's per-head form), else XLA's."""
+  def xla(qkv):
+    out, log_sum_exp = _forward(*_split_heads(qkv, heads), per_head_on_cpu)
+    return _merge_heads(out), log_sum_exp
+  if per_head_on_cpu and cpu_attention.supported(qkv, heads):
+    return lax.platform_dependent(qkv, cpu=lambda qkv: cpu_attention.token_attention_forward(qkv, heads),
+                                  default=xla)
+  return xla(qkv)
 
 
 def _token_attention_bwd(heads, per_head_on_cpu, residuals, d_out):

@@ -1,0 +1,305 @@
+// The forward of a ViT block's softmax attention on x86-64 CPUs (AVX2, FMA),
+// as an XLA FFI custom call: msjax/kernels/attention.py is its JAX side.
+//
+// qkv [..., N, 3 * H * D] (torch's fused qkv layout: (3, heads, head_dim) on the
+// last axis) -> out [..., N, H * D] (heads merged, the proj layer's input) and
+// the per-query log-sum-exp [..., H, N, 1] that the backward recomputes the
+// weights from (msjax/models/attention.py).
+//
+// Why a kernel: XLA:CPU runs each head as a `q k^T` product that writes all
+// N x N logits (7.5 MB at 1370 tokens), a pass for their sum and a second
+// product that reads them back: ~90-100 GFLOP/s against ~160 for a large
+// matmul on the same machine. Here a block of 24 queries at a time has its
+// logits (24 x N, ~130 KB at N = 1370) computed, exponentiated, summed and
+// multiplied by v while they are in the core's L2 cache; k is packed once
+// per head into 16-key panels that a register tile of 6 queries x 16 keys
+// reads from L1. A block sees all keys at once, so the softmax is exact, not
+// flash attention's running rescale.
+
+#include <immintrin.h>
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <condition_variable>
+#include <cstdint>
+#include <memory>
+#include <mutex>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr int64_t kTileRows = 6;    // queries per register tile
+constexpr int64_t kLanes = 8;       // floats per AVX2 vector
+constexpr int64_t kTileCols = 16;   // keys (logits) or channels (output) per register tile
+constexpr int64_t kBlockRows = 24;  // queries per block: 4 tiles share each k panel
+constexpr int64_t kKeyChunk = 128;  // keys per pass of the weights x v product: v's rows in L1
+
+// 2^x for x <= 0, to ~2 ulp: 2^round(x) times a degree-7 polynomial of the
+// fraction in [-0.5, 0.5]. Below -126 it returns 2^-126 times that, which a
+// sum of positive weights (the largest is 1) cannot tell from 0.
+inline __m256 Exp2NonPositive(__m256 x) {
+  x = _mm256_max_ps(x, _mm256_set1_ps(-126.0f));
+  const __m256 n = _mm256_round_ps(x, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  const __m256 f = _mm256_sub_ps(x, n);
+  // ln(2)^k / k!, k = 7 .. 1: e^(f ln 2).
+  __m256 p = _mm256_set1_ps(1.5252733804059840e-05f);
+  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(1.5403530393381608e-04f));
+  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(1.3333558146428443e-03f));
+  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(9.6181291076284772e-03f));
+  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(5.5504108664821580e-02f));
+  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(2.4022650695910071e-01f));
+  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(6.9314718055994531e-01f));
+  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(1.0f));
+  const __m256i exponent = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23);
+  return _mm256_mul_ps(p, _mm256_castsi256_ps(exponent));
+}
+
+inline float HorizontalMax(__m256 x) {
+  __m128 m = _mm_max_ps(_mm256_castps256_ps128(x), _mm256_extractf128_ps(x, 1));
+  m = _mm_max_ps(m, _mm_movehl_ps(m, m));
+  m = _mm_max_ss(m, _mm_movehdup_ps(m));
+  return _mm_cvtss_f32(m);
+}
+
+inline float HorizontalSum(__m256 x) {
+  __m128 s = _mm_add_ps(_mm256_castps256_ps128(x), _mm256_extractf128_ps(x, 1));
+  s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+  s = _mm_add_ss(s, _mm_movehdup_ps(s));
+  return _mm_cvtss_f32(s);
+}
+
+// logits[r][0..16) = sum_d q[r][d] panel[d][0..16) for the 6 rows of a tile:
+// q `[6, dim]` at row stride `dim`, the panel `[dim, 16]`, logits at `stride`.
+inline void LogitsTile(const float* q, const float* panel, int64_t dim, float* logits, int64_t stride) {
+  __m256 acc[kTileRows][2];
+  for (auto& row : acc) row[0] = row[1] = _mm256_setzero_ps();
+  for (int64_t d = 0; d < dim; ++d) {
+    const __m256 k0 = _mm256_load_ps(panel + d * kTileCols);
+    const __m256 k1 = _mm256_load_ps(panel + d * kTileCols + kLanes);
+    for (int64_t r = 0; r < kTileRows; ++r) {
+      const __m256 qrd = _mm256_broadcast_ss(q + r * dim + d);
+      acc[r][0] = _mm256_fmadd_ps(qrd, k0, acc[r][0]);
+      acc[r][1] = _mm256_fmadd_ps(qrd, k1, acc[r][1]);
+    }
+  }
+  for (int64_t r = 0; r < kTileRows; ++r) {
+    _mm256_storeu_ps(logits + r * stride, acc[r][0]);
+    _mm256_storeu_ps(logits + r * stride + kLanes, acc[r][1]);
+  }
+}
+
+// out[r][0..16) += sum_{key < keys} weights[r][key] v[key][0..16) for the 6
+// rows of a tile: weights at `weights_stride`, v's rows at `v_stride`, out at
+// row stride `out_stride`.
+inline void WeightsTimesValuesTile(const float* weights, int64_t weights_stride, const float* v, int64_t v_stride,
+                                   int64_t keys, float* out, int64_t out_stride) {
+  __m256 acc[kTileRows][2];
+  for (int64_t r = 0; r < kTileRows; ++r) {
+    acc[r][0] = _mm256_loadu_ps(out + r * out_stride);
+    acc[r][1] = _mm256_loadu_ps(out + r * out_stride + kLanes);
+  }
+  for (int64_t key = 0; key < keys; ++key) {
+    const __m256 v0 = _mm256_loadu_ps(v + key * v_stride);
+    const __m256 v1 = _mm256_loadu_ps(v + key * v_stride + kLanes);
+    for (int64_t r = 0; r < kTileRows; ++r) {
+      const __m256 w = _mm256_broadcast_ss(weights + r * weights_stride + key);
+      acc[r][0] = _mm256_fmadd_ps(w, v0, acc[r][0]);
+      acc[r][1] = _mm256_fmadd_ps(w, v1, acc[r][1]);
+    }
+  }
+  for (int64_t r = 0; r < kTileRows; ++r) {
+    _mm256_storeu_ps(out + r * out_stride, acc[r][0]);
+    _mm256_storeu_ps(out + r * out_stride + kLanes, acc[r][1]);
+  }
+}
+
+struct Problem {
+  const float* qkv;
+  float* out;
+  float* log_sum_exp;
+  int64_t batch, tokens, heads, dim;
+  int64_t panels;     // ceil(tokens / 16)
+  float* packed_k;    // [batch * heads, panels, dim, 16], keys past `tokens` zero
+  float* packed_v;    // [batch * heads, dim / 16, panels * 16, 16]: 16 channels of each key in a row
+  int64_t head_floats() const { return panels * kTileCols * dim; }  // one head's packed k or v
+  int64_t token_stride() const { return 3 * heads * dim; }
+  const float* row(int64_t part, int64_t b, int64_t n, int64_t h) const {  // part: 0 q, 1 k, 2 v
+    return qkv + (b * tokens + n) * token_stride() + (part * heads + h) * dim;
+  }
+};
+
+void PackKeysAndValues(const Problem& p, int64_t bh) {
+  const int64_t b = bh / p.heads, h = bh % p.heads;
+  float* k_panels = p.packed_k + bh * p.head_floats();
+  float* v_slices = p.packed_v + bh * p.head_floats();
+  const int64_t padded = p.panels * kTileCols;
+  for (int64_t n = 0; n < padded; ++n) {
+    float* k_dst = k_panels + (n / kTileCols) * p.dim * kTileCols + n % kTileCols;
+    if (n >= p.tokens) {
+      for (int64_t d = 0; d < p.dim; ++d) k_dst[d * kTileCols] = 0.0f;
+      for (int64_t d = 0; d < p.dim; d += kTileCols) std::fill_n(v_slices + (d * padded + n * kTileCols), kTileCols, 0.0f);
+      continue;
+    }
+    const float* k = p.row(1, b, n, h);
+    for (int64_t d = 0; d < p.dim; ++d) k_dst[d * kTileCols] = k[d];
+    // v's 16-channel slices of key n: contiguous 64-byte copies.
+    const float* v = p.row(2, b, n, h);
+    for (int64_t d = 0; d < p.dim; d += kTileCols) std::copy_n(v + d, kTileCols, v_slices + (d * padded + n * kTileCols));
+  }
+}
+
+// Scratch of one worker: a block's q, its logits / weights and its output.
+struct Scratch {
+  std::vector<float, std::allocator<float>> q, weights, out;
+  explicit Scratch(const Problem& p)
+      : q(kBlockRows * p.dim), weights(kBlockRows * p.panels * kTileCols), out(kBlockRows * p.dim) {}
+};
+
+void QueryBlock(const Problem& p, int64_t item, Scratch& scratch) {
+  const int64_t blocks = (p.tokens + kBlockRows - 1) / kBlockRows;
+  const int64_t bh = item / blocks, first = (item % blocks) * kBlockRows;
+  const int64_t b = bh / p.heads, h = bh % p.heads;
+  const int64_t rows = std::min(kBlockRows, p.tokens - first);
+  const int64_t tiles = (rows + kTileRows - 1) / kTileRows;
+  const int64_t stride = p.panels * kTileCols;  // of the logits
+  float* q = scratch.q.data();
+  float* logits = scratch.weights.data();
+  float* out = scratch.out.data();
+
+  std::fill(scratch.q.begin(), scratch.q.end(), 0.0f);  // rows past `rows` stay 0
+  for (int64_t r = 0; r < rows; ++r) std::copy_n(p.row(0, b, first + r, h), p.dim, q + r * p.dim);
+
+  const float* packed = p.packed_k + bh * p.head_floats();
+  for (int64_t panel = 0; panel < p.panels; ++panel) {
+    for (int64_t t = 0; t < tiles; ++t) {
+      LogitsTile(q + t * kTileRows * p.dim, packed + panel * p.dim * kTileCols, p.dim,
+                 logits + t * kTileRows * stride + panel * kTileCols, stride);
+    }
+  }
+
+  // Softmax over the `tokens` real keys (the padded ones are never read),
+  // left unnormalized: the output is divided by the sum instead (N x D
+  // divides, not N x N).
+  const float scale = 1.0f / std::sqrt(static_cast<float>(p.dim));
+  const float to_exp2 = scale * static_cast<float>(M_LOG2E);
+  const int64_t vector_end = p.tokens / kLanes * kLanes;
+  float inverse_sum[kBlockRows];
+  for (int64_t r = 0; r < rows; ++r) {
+    float* row = logits + r * stride;
+    __m256 peak8 = _mm256_set1_ps(-INFINITY);
+    for (int64_t j = 0; j < vector_end; j += kLanes) peak8 = _mm256_max_ps(peak8, _mm256_loadu_ps(row + j));
+    float peak = HorizontalMax(peak8);
+    for (int64_t j = vector_end; j < p.tokens; ++j) peak = std::max(peak, row[j]);
+    // (logit - peak) first: exact for the logits near the peak, the weights
+    // that matter most.
+    const __m256 a = _mm256_set1_ps(to_exp2), peak8_all = _mm256_set1_ps(peak);
+    __m256 sum8 = _mm256_setzero_ps();
+    for (int64_t j = 0; j < vector_end; j += kLanes) {
+      const __m256 w = Exp2NonPositive(_mm256_mul_ps(_mm256_sub_ps(_mm256_loadu_ps(row + j), peak8_all), a));
+      _mm256_storeu_ps(row + j, w);
+      sum8 = _mm256_add_ps(sum8, w);
+    }
+    float sum = HorizontalSum(sum8);
+    for (int64_t j = vector_end; j < p.tokens; ++j) {
+      row[j] = std::exp2((row[j] - peak) * to_exp2);
+      sum += row[j];
+    }
+    inverse_sum[r] = 1.0f / sum;
+    p.log_sum_exp[bh * p.tokens + first + r] = peak * scale + std::log(sum);
+  }
+
+  std::fill(scratch.out.begin(), scratch.out.end(), 0.0f);
+  const float* v_slices = p.packed_v + bh * p.head_floats();
+  for (int64_t key = 0; key < p.tokens; key += kKeyChunk) {
+    const int64_t keys = std::min(kKeyChunk, p.tokens - key);
+    for (int64_t channel = 0; channel < p.dim; channel += kTileCols) {
+      const float* v = v_slices + (channel / kTileCols * stride + key) * kTileCols;
+      for (int64_t t = 0; t < tiles; ++t) {
+        WeightsTimesValuesTile(logits + t * kTileRows * stride + key, stride, v, kTileCols, keys,
+                               out + t * kTileRows * p.dim + channel, p.dim);
+      }
+    }
+  }
+  for (int64_t r = 0; r < rows; ++r) {
+    float* dst = p.out + (b * p.tokens + first + r) * p.heads * p.dim + h * p.dim;
+    for (int64_t d = 0; d < p.dim; ++d) dst[d] = out[r * p.dim + d] * inverse_sum[r];
+  }
+}
+
+// Runs body(item, scratch) for item in [0, count) on the calling thread and
+// on XLA's intra-op threads, each with a Scratch of its own. The caller
+// takes items too and returns when all are done, so it never waits for a
+// thread that XLA has not started; a task that starts after that finds no
+// items and touches nothing but the shared counters.
+template <typename Body>
+void ParallelFor(ffi::ThreadPool& pool, const Problem& problem, int64_t count, const Body& body) {
+  struct State {
+    std::atomic<int64_t> next{0}, done{0};
+    std::mutex mutex;
+    std::condition_variable all_done;
+  };
+  auto state = std::make_shared<State>();
+  auto work = [state, count, &problem, &body]() {
+    std::unique_ptr<Scratch> scratch;
+    for (int64_t item; (item = state->next.fetch_add(1)) < count;) {
+      if (!scratch) scratch = std::make_unique<Scratch>(problem);
+      body(item, *scratch);
+      if (state->done.fetch_add(1) + 1 == count) {
+        std::lock_guard<std::mutex> lock(state->mutex);
+        state->all_done.notify_all();
+      }
+    }
+  };
+  const int64_t helpers = std::min<int64_t>(pool.num_threads(), count) - 1;
+  for (int64_t i = 0; i < helpers; ++i) pool.Schedule([work] { work(); });
+  work();
+  std::unique_lock<std::mutex> lock(state->mutex);
+  state->all_done.wait(lock, [&] { return state->done.load() == count; });
+}
+
+ffi::Error TokenAttentionForward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> qkv, int64_t heads,
+                                 ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> log_sum_exp) {
+  const auto dims = qkv.dimensions();
+  const size_t rank = dims.size();
+  if (rank < 3 || heads <= 0 || dims[rank - 1] % (3 * heads) != 0) {
+    return ffi::Error::InvalidArgument("msjax_token_attention_forward: qkv must be [..., B, N, 3 * heads * head_dim]");
+  }
+  Problem p;
+  p.qkv = qkv.typed_data();
+  p.out = out->typed_data();
+  p.log_sum_exp = log_sum_exp->typed_data();
+  p.batch = 1;  // every leading axis (a vmap's too) counts as batch
+  for (size_t i = 0; i + 2 < rank; ++i) p.batch *= dims[i];
+  p.tokens = dims[rank - 2];
+  p.heads = heads;
+  p.dim = dims[rank - 1] / (3 * heads);
+  if (p.dim % kTileCols != 0) {
+    return ffi::Error::InvalidArgument("msjax_token_attention_forward: head_dim must be a multiple of 16");
+  }
+  if (p.tokens == 0 || p.batch == 0) return ffi::Error::Success();
+  p.panels = (p.tokens + kTileCols - 1) / kTileCols;
+  std::vector<float> packed(2 * p.batch * heads * p.head_floats() + kLanes);
+  // _mm256_load_ps needs 32-byte alignment.
+  p.packed_k = reinterpret_cast<float*>((reinterpret_cast<uintptr_t>(packed.data()) + 31) & ~uintptr_t{31});
+  p.packed_v = p.packed_k + p.batch * heads * p.head_floats();
+
+  ParallelFor(pool, p, p.batch * heads, [&](int64_t bh, Scratch&) { PackKeysAndValues(p, bh); });
+  const int64_t blocks = (p.tokens + kBlockRows - 1) / kBlockRows;
+  ParallelFor(pool, p, p.batch * heads * blocks, [&](int64_t item, Scratch& s) { QueryBlock(p, item, s); });
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MsjaxTokenAttentionForward, TokenAttentionForward,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int64_t>("heads")
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());

@@ -1,0 +1,113 @@
+"""Builds, caches and registers msjax's CPU kernels (XLA FFI custom calls).
+
+The C++ sources beside this file are compiled on first use with the
+system's C++ compiler (`$CXX`, else `c++`) against the XLA FFI headers that
+jaxlib ships (`jax.ffi.include_dir()`), once per source, flags and jaxlib:
+the library is cached under `$MSJAX_CACHE_DIR` (default
+`$XDG_CACHE_HOME/msjax`, else `~/.cache/msjax`). The kernels need x86-64
+with AVX2 and FMA. Where they cannot be had (another CPU, no compiler, a
+failed build, or `MSJAX_CPU_KERNELS=0`) `available()` is False, with one
+warning saying why, and msjax runs XLA's own ops instead: the same values.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import warnings
+
+import jax
+
+SOURCES = ("attention_cpu.cc",)
+TARGETS = {"msjax_token_attention_forward": "MsjaxTokenAttentionForward"}
+FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-mavx2", "-mfma")
+ENABLED = True  # read when a program is traced: False keeps XLA's ops (an A/B in one process)
+_HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _cpu_has_avx2_fma() -> bool:
+  if platform.machine().lower() not in ("x86_64", "amd64"):
+    return False
+  try:
+    with open("/proc/cpuinfo") as f:
+      for line in f:
+        if line.startswith("flags"):
+          flags = set(line.split(":", 1)[1].split())
+          return {"avx2", "fma"} <= flags
+  except OSError:
+    pass
+  return False
+
+
+def cache_dir() -> str:
+  root = os.environ.get("MSJAX_CACHE_DIR") or os.path.join(
+      os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "msjax")
+  return os.path.join(root, "kernels")
+
+
+def _library_path(compiler: str) -> str:
+  digest = hashlib.sha256()
+  for name in SOURCES:
+    with open(os.path.join(_HERE, name), "rb") as f:
+      digest.update(f.read())
+  digest.update(" ".join((compiler, *FLAGS, jax.ffi.include_dir(), jax.__version__)).encode())
+  return os.path.join(cache_dir(), f"msjax_kernels_{digest.hexdigest()[:16]}.so")
+
+
+def build(compiler: str | None = None) -> str:
+  """Compiles the kernels (if not cached) and returns the library's path.
+  Raises RuntimeError with the compiler's output on failure."""
+  compiler = compiler or os.environ.get("CXX") or "c++"
+  if shutil.which(compiler) is None:
+    raise RuntimeError(f"no C++ compiler {compiler!r} on PATH (set $CXX)")
+  path = _library_path(compiler)
+  if os.path.exists(path):
+    return path
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  # Built under a temporary name and renamed: processes building at once
+  # never load a half-written library.
+  fd, partial = tempfile.mkstemp(suffix=".so", dir=os.path.dirname(path))
+  os.close(fd)
+  command = [compiler, *FLAGS, "-I", jax.ffi.include_dir(),
+             *(os.path.join(_HERE, name) for name in SOURCES), "-o", partial]
+  done = subprocess.run(command, capture_output=True, text=True)
+  if done.returncode != 0:
+    os.unlink(partial)
+    raise RuntimeError(f"building msjax's CPU kernels failed: {' '.join(command)}\n{done.stderr[-4000:]}")
+  os.replace(partial, path)
+  return path
+
+
+def unsupported_reason() -> str | None:
+  """Why the kernels cannot run here before any build is tried, or None."""
+  if os.environ.get("MSJAX_CPU_KERNELS", "1") == "0":
+    return "MSJAX_CPU_KERNELS=0"
+  if not sys.platform.startswith("linux") or not _cpu_has_avx2_fma():
+    return "they need Linux on x86-64 with AVX2 and FMA"
+  return None
+
+
+@functools.cache
+def available() -> bool:
+  """Whether the CPU kernels are built, loaded and registered with XLA (once
+  per process; a reason is warned about once when they are not)."""
+  reason = unsupported_reason()
+  if reason is None:
+    try:
+      library = ctypes.cdll.LoadLibrary(build())
+      for target, symbol in TARGETS.items():
+        jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(library, symbol)), platform="cpu")
+    except (RuntimeError, OSError, AttributeError) as error:
+      reason = str(error)
+  if reason is not None:
+    if os.environ.get("MSJAX_CPU_KERNELS", "1") != "0":
+      warnings.warn(f"msjax's CPU kernels are off ({reason.splitlines()[0]}); XLA's ops run instead", stacklevel=2)
+    return False
+  return True
