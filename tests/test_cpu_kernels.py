@@ -99,7 +99,7 @@ def test_model_attention_uses_the_kernel_and_matches_xla(monkeypatch):
 
   results = {}
   for enabled in (True, False):
-    monkeypatch.setattr(library, "ENABLED", enabled)
+    monkeypatch.setattr(cpu_attention, "ENABLED", enabled)
     compiled = _compiled(value_and_grad, qkv)
     assert ("msjax_token_attention_forward" in compiled.as_text()) == enabled
     results[enabled] = compiled(qkv)
@@ -152,3 +152,4 @@ def test_the_library_is_built_once_per_source(tmp_path):
   second = _fresh_process(code, MSJAX_CACHE_DIR=str(tmp_path)).stdout.strip()
   assert second == first and os.stat(second).st_mtime_ns == stamp
   assert first.startswith(str(tmp_path))
+

@@ -16,11 +16,13 @@ import jax.numpy as jnp
 
 from msjax.kernels import library
 
+ENABLED = True  # read when a program is traced: False keeps XLA's op (an A/B in one process)
+
 
 def supported(qkv, heads: int) -> bool:
   """Whether the kernel runs this qkv: float32, head_dim a multiple of 16,
-  a CPU backend and the library built (`library.ENABLED` read each time)."""
-  return (library.ENABLED and jax.default_backend() == "cpu" and qkv.dtype == jnp.float32 and qkv.ndim >= 3 and qkv.shape[-1] % (3 * heads) == 0
+  a CPU backend and the library built (`ENABLED` read each time)."""
+  return (ENABLED and jax.default_backend() == "cpu" and qkv.dtype == jnp.float32 and qkv.ndim >= 3 and qkv.shape[-1] % (3 * heads) == 0
           and (qkv.shape[-1] // (3 * heads)) % 16 == 0 and library.available())
 
 

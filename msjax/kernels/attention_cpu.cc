@@ -19,14 +19,12 @@
 #include <immintrin.h>
 
 #include <algorithm>
-#include <atomic>
 #include <cmath>
-#include <condition_variable>
 #include <cstdint>
 #include <memory>
-#include <mutex>
 #include <vector>
 
+#include "msjax/kernels/parallel_for.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -155,7 +153,7 @@ void PackKeysAndValues(const Problem& p, int64_t bh) {
 
 // Scratch of one worker: a block's q, its logits / weights and its output.
 struct Scratch {
-  std::vector<float, std::allocator<float>> q, weights, out;
+  std::vector<float> q, weights, out;
   explicit Scratch(const Problem& p)
       : q(kBlockRows * p.dim), weights(kBlockRows * p.panels * kTileCols), out(kBlockRows * p.dim) {}
 };
@@ -231,37 +229,6 @@ void QueryBlock(const Problem& p, int64_t item, Scratch& scratch) {
   }
 }
 
-// Runs body(item, scratch) for item in [0, count) on the calling thread and
-// on XLA's intra-op threads, each with a Scratch of its own. The caller
-// takes items too and returns when all are done, so it never waits for a
-// thread that XLA has not started; a task that starts after that finds no
-// items and touches nothing but the shared counters.
-template <typename Body>
-void ParallelFor(ffi::ThreadPool& pool, const Problem& problem, int64_t count, const Body& body) {
-  struct State {
-    std::atomic<int64_t> next{0}, done{0};
-    std::mutex mutex;
-    std::condition_variable all_done;
-  };
-  auto state = std::make_shared<State>();
-  auto work = [state, count, &problem, &body]() {
-    std::unique_ptr<Scratch> scratch;
-    for (int64_t item; (item = state->next.fetch_add(1)) < count;) {
-      if (!scratch) scratch = std::make_unique<Scratch>(problem);
-      body(item, *scratch);
-      if (state->done.fetch_add(1) + 1 == count) {
-        std::lock_guard<std::mutex> lock(state->mutex);
-        state->all_done.notify_all();
-      }
-    }
-  };
-  const int64_t helpers = std::min<int64_t>(pool.num_threads(), count) - 1;
-  for (int64_t i = 0; i < helpers; ++i) pool.Schedule([work] { work(); });
-  work();
-  std::unique_lock<std::mutex> lock(state->mutex);
-  state->all_done.wait(lock, [&] { return state->done.load() == count; });
-}
-
 ffi::Error TokenAttentionForward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> qkv, int64_t heads,
                                  ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> log_sum_exp) {
   const auto dims = qkv.dimensions();
@@ -288,9 +255,11 @@ ffi::Error TokenAttentionForward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> qkv
   p.packed_k = reinterpret_cast<float*>((reinterpret_cast<uintptr_t>(packed.data()) + 31) & ~uintptr_t{31});
   p.packed_v = p.packed_k + p.batch * heads * p.head_floats();
 
-  ParallelFor(pool, p, p.batch * heads, [&](int64_t bh, Scratch&) { PackKeysAndValues(p, bh); });
+  msjax::ParallelFor(pool, p.batch * heads, [&] { return [&](int64_t bh) { PackKeysAndValues(p, bh); }; });
   const int64_t blocks = (p.tokens + kBlockRows - 1) / kBlockRows;
-  ParallelFor(pool, p, p.batch * heads * blocks, [&](int64_t item, Scratch& s) { QueryBlock(p, item, s); });
+  msjax::ParallelFor(pool, p.batch * heads * blocks, [&] {
+    return [&p, scratch = std::make_shared<Scratch>(p)](int64_t item) { QueryBlock(p, item, *scratch); };
+  });
   return ffi::Error::Success();
 }
 

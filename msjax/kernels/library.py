@@ -26,9 +26,9 @@ import warnings
 import jax
 
 SOURCES = ("attention_cpu.cc",)
+HEADERS = ("parallel_for.h",)
 TARGETS = {"msjax_token_attention_forward": "MsjaxTokenAttentionForward"}
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-mavx2", "-mfma")
-ENABLED = True  # read when a program is traced: False keeps XLA's ops (an A/B in one process)
 _HERE = os.path.dirname(os.path.abspath(__file__))
 
 
@@ -54,7 +54,7 @@ def cache_dir() -> str:
 
 def _library_path(compiler: str) -> str:
   digest = hashlib.sha256()
-  for name in SOURCES:
+  for name in (*SOURCES, *HEADERS):
     with open(os.path.join(_HERE, name), "rb") as f:
       digest.update(f.read())
   digest.update(" ".join((compiler, *FLAGS, jax.ffi.include_dir(), jax.__version__)).encode())
@@ -75,7 +75,7 @@ def build(compiler: str | None = None) -> str:
   # never load a half-written library.
   fd, partial = tempfile.mkstemp(suffix=".so", dir=os.path.dirname(path))
   os.close(fd)
-  command = [compiler, *FLAGS, "-I", jax.ffi.include_dir(),
+  command = [compiler, *FLAGS, "-I", jax.ffi.include_dir(), "-I", os.path.dirname(os.path.dirname(_HERE)),
              *(os.path.join(_HERE, name) for name in SOURCES), "-o", partial]
   done = subprocess.run(command, capture_output=True, text=True)
   if done.returncode != 0:
