@@ -133,14 +133,28 @@ def msjax_only(framework: str, args) -> dict:
   return dict(matmul_dtype=args.matmul_dtype) if framework == "msjax" else {}
 
 
-def measure_memory(framework: str, size: int, batch: int, remat: bool, **kwargs) -> float:
-  """Peak RSS (MiB) of a fresh process that builds the framework's step and runs it twice."""
+def _memory_process(framework: str, size: int, batch: int, remat: bool, **kwargs) -> subprocess.Popen:
+  """A fresh process that builds the framework's step, runs it twice and
+  prints its peak RSS (MiB)."""
   here = os.path.dirname(os.path.abspath(__file__))
   code = (f"import sys; sys.path.insert(0, {here!r}); import train_step as b; "
           f"run = b.BUILDERS[{framework!r}]({size}, {batch}, {remat}, **{kwargs!r}); run(); run(); "
           f"print(b.peak_rss_mb())")
-  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-  return float(out.stdout.strip().splitlines()[-1])
+  return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def measure_memory(frameworks, size: int, batch: int, remat: bool, kwargs_of) -> dict[str, float]:
+  """Peak RSS (MiB) of each framework's step, each in a fresh process. The
+  processes run side by side (a process's peak RSS does not depend on what
+  else runs): ~1 minute less of `make bench` than one after another."""
+  processes = {name: _memory_process(name, size, batch, remat, **kwargs_of(name)) for name in frameworks}
+  peaks = {}
+  for name, process in processes.items():
+    out, err = process.communicate()
+    if process.returncode != 0:
+      raise RuntimeError(f"the {name} memory process failed (exit {process.returncode}): {err[-2000:]}")
+    peaks[name] = float(out.strip().splitlines()[-1])
+  return peaks
 
 
 def main() -> int:
@@ -177,12 +191,11 @@ def main() -> int:
       machine=dict(cpu_count=os.cpu_count(), platform=platform.platform(), jax_backend=jax.default_backend()),
       versions=dict(jax=jax.__version__, torch=torch.__version__),
   )
+  peaks = measure_memory(times, args.size, args.batch, args.remat, lambda name: msjax_only(name, args))
   for name, samples in times.items():
     median = statistics.median(samples)
     result[name] = dict(median_step_s=median, steps_per_s=1 / median, images_per_s=args.batch / median,
-                        step_s=samples, first_step_s=first_step_s[name],
-                        peak_rss_mb=measure_memory(name, args.size, args.batch, args.remat,
-                                                   **msjax_only(name, args)))
+                        step_s=samples, first_step_s=first_step_s[name], peak_rss_mb=peaks[name])
   result["msjax_speedup"] = result["torch"]["median_step_s"] / result["msjax"]["median_step_s"]
   result["wall_s"] = time.perf_counter() - started
   text = json.dumps(result, indent=2)
