@@ -6,7 +6,9 @@
 Runs: the 518x518 batch-1 forward against PyTorch (bench/forward.py, float32
 sides), the
 msjax-only sweeps over resolution (392, 518, 728; batch 1) and batch (1, 2, 4;
-518), the per-op profile of the one-anchor forward (bench/xla_profile.py), the
+518), one ViT-S layer's attention forward (msjax's kernel, XLA's, PyTorch's;
+bench/attention.py, batch 1 and 2), the per-op profile of the one-anchor
+forward (bench/xla_profile.py), the
 DPT heads' conv gradients (bench/conv_grad.py), matmul throughput by dtype
 (bench/matmul.py), the train step against PyTorch (bench/train_step.py), its
 PyTorch side's per-op profile (bench/torch_profile.py), the data pipeline (bench/data.py) and the GPU script (bench/gpu.py: "not
@@ -39,6 +41,8 @@ def jobs(quick: bool) -> list[tuple[str, list[str]]]:
   return ([("forward_518_b1", ["forward.py", *float32_sides]
             + (runs if quick else ["--runs", "7", "--warmup", "2"]))]
           + [(name, args + runs) for name, args in sweep]
+          + [(f"attention_518_b{batch}", ["attention.py", "--batch", str(batch), "--runs", "3" if quick else "20"])
+             for batch in (1, 2)]
           + [("profile_forward_518_b1", ["xla_profile.py", "--program", "forward", "--runs", "2" if quick else "3"]),
              ("conv_grad", ["conv_grad.py", "--runs", "2" if quick else "5"]),
              ("matmul", ["matmul.py", "--runs", "2" if quick else "7"]),

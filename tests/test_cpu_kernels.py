@@ -115,6 +115,32 @@ def test_bfloat16_keeps_xla_attention():
   assert "msjax_token_attention_forward" not in _compiled(lambda t: token_attention(t, 2), qkv).as_text()
 
 
+_SHARDED = """
+import jax, jax.numpy as jnp, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from msjax.models.attention import token_attention
+mesh = Mesh(np.array(jax.devices()), ("data",))
+qkv = np.random.default_rng(0).normal(size=(4, 37, 3 * 2 * 16)).astype(np.float32)
+sharded = jax.device_put(qkv, NamedSharding(mesh, P("data")))
+compiled = jax.jit(lambda t: token_attention(t, 2)).lower(sharded).compile()
+text = compiled.as_text()
+out = compiled(sharded)
+alone = jax.jit(lambda t: token_attention(t, 2))(qkv)
+print(text.count('custom_call_target="msjax_token_attention_forward"'), "all-gather" in text,
+      out.sharding.spec == P("data"), float(jnp.abs(out - alone).max()))
+"""
+
+
+@needs_kernels
+def test_a_batch_sharded_jit_runs_the_kernel_on_each_devices_part():
+  """Over 2 CPU devices: each runs the kernel on its half of the batch (no
+  all-gather of qkv), and the output stays sharded, with the same values."""
+  done = _fresh_process(_SHARDED, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+  count, gathered, sharded, diff = done.stdout.split()
+  assert (count, gathered, sharded) == ("1", "False", "True"), done.stdout
+  assert float(diff) < 1e-6
+
+
 def _fresh_process(code, **env):
   return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                         env={**os.environ, **env}, check=True)

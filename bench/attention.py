@@ -1,0 +1,104 @@
+"""One ViT block's attention forward on CPU: msjax's kernel, XLA's per-head
+form, PyTorch's `scaled_dot_product_attention`.
+
+  .venv/bin/python bench/attention.py [--batch 1] [--tokens 1370] [--heads 6] [--head-dim 64] [--runs 20]
+
+The msjax sides (`msjax/kernels/attention_cpu.cc`, and the same
+`token_attention` forward with `msjax.kernels.attention.ENABLED = False`)
+take the fused qkv projection `[B, N, 3 * heads * head_dim]` and return the
+merged heads and the log-sum-exp, as the ViT blocks call them; they alternate
+call by call. PyTorch runs q, k, v `[B, heads, N, head_dim]` in a loop of
+its own afterwards: its OpenMP threads spin for a while after each call, and
+whatever runs next on the 2 cores is slowed by it (5-10 ms a call when the
+three sides alternated). Prints one JSON object: medians after 2 warm-ups,
+GFLOP/s of the two products, the sides' largest difference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+
+import jax
+import numpy as np
+import torch
+
+from msjax import xla_options
+from msjax.kernels import attention as cpu_attention
+from msjax.kernels import library
+from msjax.models import attention
+
+
+def _cpu_name() -> str:
+  with open("/proc/cpuinfo") as f:
+    return next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), platform.machine())
+
+
+def _compiled(enabled: bool, qkv, heads: int):
+  cpu_attention.ENABLED = enabled
+  jax.clear_caches()  # the trace of _token_forward is cached per setting otherwise
+  fn = jax.jit(lambda x: attention._token_forward(x, heads, True),
+               compiler_options=xla_options.compiler_options())
+  compiled = fn.lower(qkv).compile()
+  assert ("msjax_token_attention_forward" in compiled.as_text()) == enabled
+  return compiled
+
+
+def main() -> int:
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("--batch", type=int, default=1)
+  parser.add_argument("--tokens", type=int, default=1370)  # 518x518 at patch 14, and the class token
+  parser.add_argument("--heads", type=int, default=6)
+  parser.add_argument("--head-dim", type=int, default=64)
+  parser.add_argument("--runs", type=int, default=20)
+  args = parser.parse_args()
+  if not library.available():
+    print(json.dumps({"benchmark": "attention", "reason": "msjax's CPU kernels are not available here"}))
+    return 2
+
+  b, n, h, d = args.batch, args.tokens, args.heads, args.head_dim
+  qkv = np.random.default_rng(0).normal(size=(b, n, 3 * h * d)).astype(np.float32)
+  programs = {"msjax_kernel": _compiled(True, qkv, h), "msjax_xla": _compiled(False, qkv, h)}
+  cpu_attention.ENABLED = True
+  calls = {name: (lambda c=c: jax.block_until_ready(c(qkv))) for name, c in programs.items()}
+  times = {name: [] for name in calls}
+  for i in range(args.runs + 2):
+    for name, call in calls.items():
+      tic = time.perf_counter()
+      call()
+      if i >= 2:
+        times[name].append(time.perf_counter() - tic)
+
+  torch.set_num_threads(os.cpu_count())
+  q, k, v = (torch.from_numpy(np.ascontiguousarray(x))
+             for x in qkv.reshape(b, n, 3, h, d).transpose(2, 0, 3, 1, 4))
+  times["torch_sdpa"] = []
+  for i in range(args.runs + 2):
+    tic = time.perf_counter()
+    torch_out = torch.nn.functional.scaled_dot_product_attention(q, k, v)
+    if i >= 2:
+      times["torch_sdpa"].append(time.perf_counter() - tic)
+
+  outs = {name: np.asarray(program(qkv)[0]) for name, program in programs.items()}
+  outs["torch_sdpa"] = torch_out.transpose(1, 2).reshape(b, n, h * d).numpy()
+  gflop = 4 * b * h * n * n * d / 1e9  # q k^T and weights x v
+  median = {name: statistics.median(t) for name, t in times.items()}
+  print(json.dumps(dict(
+      benchmark="attention", batch=b, tokens=n, heads=h, head_dim=d, runs=args.runs,
+      median_s=median, gflop_s={name: gflop / s for name, s in median.items()},
+      ratio_over_torch={name: s / median["torch_sdpa"] for name, s in median.items() if name != "torch_sdpa"},
+      max_abs_diff_from_torch={name: float(np.abs(out - outs["torch_sdpa"]).max())
+                               for name, out in outs.items() if name != "torch_sdpa"},
+      times_s=times,
+      machine=dict(cpus=os.cpu_count(), processor=_cpu_name(),
+                   platform=platform.platform(), load_average=os.getloadavg()),
+      versions=dict(jax=jax.__version__, torch=torch.__version__)), indent=1))
+  return 0
+
+
+if __name__ == "__main__":
+  raise SystemExit(main())
