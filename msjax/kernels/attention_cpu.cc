@@ -71,48 +71,30 @@ inline float HorizontalSum(__m256 x) {
   return _mm_cvtss_f32(s);
 }
 
-// logits[r][0..16) = sum_d q[r][d] panel[d][0..16) for the 6 rows of a tile:
-// q `[6, dim]` at row stride `dim`, the panel `[dim, 16]`, logits at `stride`.
-inline void LogitsTile(const float* q, const float* panel, int64_t dim, float* logits, int64_t stride) {
+// The register tile of both products, for the 6 rows of a tile:
+// c[r][0..16) = sum_{t < count} a[r * a_stride + t] b[t * b_stride + 0..16),
+// written over c (row stride c_stride) or added to it (`accumulate`).
+// The logits: a = q, b = a k panel, t over head_dim; the output: a = the
+// weights, b = v's 16-channel rows, t over keys.
+inline void Tile(const float* a, int64_t a_stride, const float* b, int64_t b_stride, int64_t count,
+                 float* c, int64_t c_stride, bool accumulate) {
   __m256 acc[kTileRows][2];
-  for (auto& row : acc) row[0] = row[1] = _mm256_setzero_ps();
-  for (int64_t d = 0; d < dim; ++d) {
-    const __m256 k0 = _mm256_load_ps(panel + d * kTileCols);
-    const __m256 k1 = _mm256_load_ps(panel + d * kTileCols + kLanes);
+  for (int64_t r = 0; r < kTileRows; ++r) {
+    acc[r][0] = accumulate ? _mm256_loadu_ps(c + r * c_stride) : _mm256_setzero_ps();
+    acc[r][1] = accumulate ? _mm256_loadu_ps(c + r * c_stride + kLanes) : _mm256_setzero_ps();
+  }
+  for (int64_t t = 0; t < count; ++t) {
+    const __m256 b0 = _mm256_loadu_ps(b + t * b_stride);
+    const __m256 b1 = _mm256_loadu_ps(b + t * b_stride + kLanes);
     for (int64_t r = 0; r < kTileRows; ++r) {
-      const __m256 qrd = _mm256_broadcast_ss(q + r * dim + d);
-      acc[r][0] = _mm256_fmadd_ps(qrd, k0, acc[r][0]);
-      acc[r][1] = _mm256_fmadd_ps(qrd, k1, acc[r][1]);
+      const __m256 art = _mm256_broadcast_ss(a + r * a_stride + t);
+      acc[r][0] = _mm256_fmadd_ps(art, b0, acc[r][0]);
+      acc[r][1] = _mm256_fmadd_ps(art, b1, acc[r][1]);
     }
   }
   for (int64_t r = 0; r < kTileRows; ++r) {
-    _mm256_storeu_ps(logits + r * stride, acc[r][0]);
-    _mm256_storeu_ps(logits + r * stride + kLanes, acc[r][1]);
-  }
-}
-
-// out[r][0..16) += sum_{key < keys} weights[r][key] v[key][0..16) for the 6
-// rows of a tile: weights at `weights_stride`, v's rows at `v_stride`, out at
-// row stride `out_stride`.
-inline void WeightsTimesValuesTile(const float* weights, int64_t weights_stride, const float* v, int64_t v_stride,
-                                   int64_t keys, float* out, int64_t out_stride) {
-  __m256 acc[kTileRows][2];
-  for (int64_t r = 0; r < kTileRows; ++r) {
-    acc[r][0] = _mm256_loadu_ps(out + r * out_stride);
-    acc[r][1] = _mm256_loadu_ps(out + r * out_stride + kLanes);
-  }
-  for (int64_t key = 0; key < keys; ++key) {
-    const __m256 v0 = _mm256_loadu_ps(v + key * v_stride);
-    const __m256 v1 = _mm256_loadu_ps(v + key * v_stride + kLanes);
-    for (int64_t r = 0; r < kTileRows; ++r) {
-      const __m256 w = _mm256_broadcast_ss(weights + r * weights_stride + key);
-      acc[r][0] = _mm256_fmadd_ps(w, v0, acc[r][0]);
-      acc[r][1] = _mm256_fmadd_ps(w, v1, acc[r][1]);
-    }
-  }
-  for (int64_t r = 0; r < kTileRows; ++r) {
-    _mm256_storeu_ps(out + r * out_stride, acc[r][0]);
-    _mm256_storeu_ps(out + r * out_stride + kLanes, acc[r][1]);
+    _mm256_storeu_ps(c + r * c_stride, acc[r][0]);
+    _mm256_storeu_ps(c + r * c_stride + kLanes, acc[r][1]);
   }
 }
 
@@ -175,8 +157,8 @@ void QueryBlock(const Problem& p, int64_t item, Scratch& scratch) {
   const float* packed = p.packed_k + bh * p.head_floats();
   for (int64_t panel = 0; panel < p.panels; ++panel) {
     for (int64_t t = 0; t < tiles; ++t) {
-      LogitsTile(q + t * kTileRows * p.dim, packed + panel * p.dim * kTileCols, p.dim,
-                 logits + t * kTileRows * stride + panel * kTileCols, stride);
+      Tile(q + t * kTileRows * p.dim, p.dim, packed + panel * p.dim * kTileCols, kTileCols, p.dim,
+           logits + t * kTileRows * stride + panel * kTileCols, stride, /*accumulate=*/false);
     }
   }
 
@@ -218,8 +200,8 @@ void QueryBlock(const Problem& p, int64_t item, Scratch& scratch) {
     for (int64_t channel = 0; channel < p.dim; channel += kTileCols) {
       const float* v = v_slices + (channel / kTileCols * stride + key) * kTileCols;
       for (int64_t t = 0; t < tiles; ++t) {
-        WeightsTimesValuesTile(logits + t * kTileRows * stride + key, stride, v, kTileCols, keys,
-                               out + t * kTileRows * p.dim + channel, p.dim);
+        Tile(logits + t * kTileRows * stride + key, stride, v, kTileCols, keys,
+             out + t * kTileRows * p.dim + channel, p.dim, /*accumulate=*/true);
       }
     }
   }
@@ -250,9 +232,9 @@ ffi::Error TokenAttentionForward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> qkv
   }
   if (p.tokens == 0 || p.batch == 0) return ffi::Error::Success();
   p.panels = (p.tokens + kTileCols - 1) / kTileCols;
-  std::vector<float> packed(2 * p.batch * heads * p.head_floats() + kLanes);
-  // _mm256_load_ps needs 32-byte alignment.
-  p.packed_k = reinterpret_cast<float*>((reinterpret_cast<uintptr_t>(packed.data()) + 31) & ~uintptr_t{31});
+  std::vector<float> packed(2 * p.batch * heads * p.head_floats() + kTileCols);
+  // 64-byte aligned: each packed row of 16 floats is one cache line.
+  p.packed_k = reinterpret_cast<float*>((reinterpret_cast<uintptr_t>(packed.data()) + 63) & ~uintptr_t{63});
   p.packed_v = p.packed_k + p.batch * heads * p.head_floats();
 
   msjax::ParallelFor(pool, p.batch * heads, [&] { return [&](int64_t bh) { PackKeysAndValues(p, bh); }; });
