@@ -41,7 +41,7 @@ def jobs(quick: bool) -> list[tuple[str, list[str]]]:
   return ([("forward_518_b1", ["forward.py", *float32_sides]
             + (runs if quick else ["--runs", "7", "--warmup", "2"]))]
           + [(name, args + runs) for name, args in sweep]
-          + [(f"attention_518_b{batch}", ["attention.py", "--batch", str(batch), "--runs", "3" if quick else "20"])
+          + [(f"attention_518_b{batch}", ["attention.py", "--batch", str(batch), "--runs", "3" if quick else "10"])
              for batch in (1, 2)]
           + [("profile_forward_518_b1", ["xla_profile.py", "--program", "forward", "--runs", "2" if quick else "3"]),
              ("conv_grad", ["conv_grad.py", "--runs", "2" if quick else "5"]),
