@@ -4,6 +4,7 @@ of them against XLA's ops, and the fallback where they cannot be built."""
 import os
 import subprocess
 import sys
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -167,6 +168,21 @@ def test_kernels_can_be_turned_off_without_a_warning(tmp_path):
           "from msjax.kernels import library\nprint(library.available())\n")
   done = _fresh_process(code, MSJAX_CPU_KERNELS="0", MSJAX_CACHE_DIR=str(tmp_path))
   assert done.stdout.strip() == "False", done.stderr
+
+
+def test_another_cpu_falls_back_without_a_warning(monkeypatch):
+  """A CPU without AVX2 (or not x86-64) is expected, not an error: no build
+  is tried, nothing is warned, and the model's attention is XLA's."""
+  monkeypatch.setattr(library, "_cpu_has_avx2_fma", lambda: False)
+  library.available.cache_clear()
+  try:
+    with warnings.catch_warnings():
+      warnings.simplefilter("error")
+      assert library.unsupported_reason() is not None and not library.available()
+      qkv = jnp.ones((1, 8, 3 * 2 * 16), jnp.float32)
+      assert not cpu_attention.supported(qkv, 2)
+  finally:
+    library.available.cache_clear()  # the next test finds the real CPU again
 
 
 @needs_kernels

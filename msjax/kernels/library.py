@@ -5,9 +5,10 @@ system's C++ compiler (`$CXX`, else `c++`) against the XLA FFI headers that
 jaxlib ships (`jax.ffi.include_dir()`), once per source, flags and jaxlib:
 the library is cached under `$MSJAX_CACHE_DIR` (default
 `$XDG_CACHE_HOME/msjax`, else `~/.cache/msjax`). The kernels need x86-64
-with AVX2 and FMA. Where they cannot be had (another CPU, no compiler, a
-failed build, or `MSJAX_CPU_KERNELS=0`) `available()` is False, with one
-warning saying why, and msjax runs XLA's own ops instead: the same values.
+with AVX2 and FMA. Where they cannot be had `available()` is False and
+msjax runs XLA's own ops instead, with the same values: silently on another
+CPU or with `MSJAX_CPU_KERNELS=0`, with one warning saying why where a
+build was tried and failed (no compiler, a compiler error).
 """
 
 from __future__ import annotations
@@ -97,17 +98,15 @@ def unsupported_reason() -> str | None:
 @functools.cache
 def available() -> bool:
   """Whether the CPU kernels are built, loaded and registered with XLA (once
-  per process; a reason is warned about once when they are not)."""
-  reason = unsupported_reason()
-  if reason is None:
-    try:
-      library = ctypes.cdll.LoadLibrary(build())
-      for target, symbol in TARGETS.items():
-        jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(library, symbol)), platform="cpu")
-    except (RuntimeError, OSError, AttributeError) as error:
-      reason = str(error)
-  if reason is not None:
-    if os.environ.get("MSJAX_CPU_KERNELS", "1") != "0":
-      warnings.warn(f"msjax's CPU kernels are off ({reason.splitlines()[0]}); XLA's ops run instead", stacklevel=2)
+  per process; a failed build is warned about once)."""
+  if unsupported_reason() is not None:
+    return False
+  try:
+    library = ctypes.cdll.LoadLibrary(build())
+    for target, symbol in TARGETS.items():
+      jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(library, symbol)), platform="cpu")
+  except (RuntimeError, OSError, AttributeError) as error:
+    warnings.warn(f"msjax's CPU kernels are off ({str(error).splitlines()[0]}); XLA's ops run instead",
+                  stacklevel=2)
     return False
   return True
