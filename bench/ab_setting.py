@@ -1,12 +1,14 @@
-"""Two settings of one msjax module attribute or XLA option, the train step under each, in one process.
+"""Two settings of one msjax module attribute or XLA option, the train step (or a forward) under each, in one process.
 
   .venv/bin/python bench/ab_setting.py msjax.models.conv.MIN_CHUNKS 4 1
                                        [--rounds 12] [--size 518] [--batch 2]
+                                       [--program train|forward|auto]
   .venv/bin/python bench/ab_setting.py xla:xla_cpu_experimental_ynn_fusion_type \
                                        default LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT
 
 Sets the attribute to the first value and compiles bench/train_step.py's msjax
-step, then does the same with the second value. Between the builds it calls
+step (`--program forward`: the one-anchor Metric-Solver forward, batch 1 by
+default; `auto`: its `auto_heads`), then does the same with the second value. Between the builds it calls
 `jax.clear_caches()`: jax caches the traces of custom_vjp rules, and without
 the call the second build compiled the first's program. It then warms up
 both and times them alternately, step by step: A, B, A, B, ...
@@ -85,6 +87,27 @@ def _set(setting):
     setattr(module, name, original)
 
 
+def _forward_program(size: int, batch: int, program: str):
+  """(jitted forward, its inputs): the Metric-Solver vits forward with random
+  weights at anchor index 3 (10 m), or its `auto_heads` (every anchor's
+  near head and the largest anchor's far head), compiled with msjax's options."""
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+
+  from msjax import models, xla_options
+
+  model = models.build_model(models.model_config("metric_solver", "vits"))
+  x = jnp.asarray(np.random.default_rng(0).normal(size=(batch, size, size, 3)), jnp.float32)
+  anchor = jnp.full((batch,), 3, jnp.int32)
+  params = jax.jit(model.init)(jax.random.key(0), x, anchor)["params"]
+  if program == "forward":
+    fn = lambda params, x: model.apply({"params": params}, x, anchor)
+  else:
+    fn = lambda params, x: model.apply({"params": params}, x, method="auto_heads")
+  return jax.jit(fn, compiler_options=xla_options.compiler_options()), (params, x)
+
+
 def main() -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("attribute", help="module.path.NAME (e.g. msjax.models.conv.MIN_CHUNKS) or xla:OPTION")
@@ -92,8 +115,11 @@ def main() -> int:
   parser.add_argument("b", help="the second value")
   parser.add_argument("--rounds", type=int, default=12, help="timed pairs of steps")
   parser.add_argument("--size", type=int, default=518)
-  parser.add_argument("--batch", type=int, default=2)
+  parser.add_argument("--batch", type=int, default=None, help="default 2 for the train step, 1 for a forward")
+  parser.add_argument("--program", default="train", choices=("train", "forward", "auto"),
+                      help="the train step, the one-anchor Metric-Solver forward, or its `auto_heads` forward")
   args = parser.parse_args()
+  args.batch = args.batch or (2 if args.program == "train" else 1)
 
   import jax
 
@@ -111,18 +137,27 @@ def main() -> int:
   for label, (compiler_options, setting) in builds.items():
     with _set(setting):
       jax.clear_caches()
-      step, state, batch = train_step.msjax_program(args.size, args.batch)
+      if args.program == "train":
+        step, state, batch = train_step.msjax_program(args.size, args.batch)
+        inputs = (state, batch)
+      else:
+        step, inputs = _forward_program(args.size, args.batch, args.program)
       try:
-        compiled = step.lower(state, batch).compile(compiler_options=compiler_options)
+        compiled = step.lower(*inputs).compile(compiler_options=compiler_options)
       except Exception as error:  # XLA reports a bad option as a generic error
         raise SystemExit(f"bench/ab_setting.py: {args.attribute} = {values[label]!r}: "
                          f"{str(error).splitlines()[0]}")
     programs[label] = hashlib.sha256(compiled.as_text().encode()).hexdigest()[:16]
-    holder = {"state": state}
+    holder = {"inputs": inputs}
 
-    def run(compiled=compiled, holder=holder, batch=batch):
-      holder["state"], metrics = compiled(holder["state"], batch)
-      jax.block_until_ready(metrics["loss"])
+    def run(compiled=compiled, holder=holder, program=args.program):
+      if program == "train":  # the step donates its state: carry the new one
+        state, batch = holder["inputs"]
+        state, metrics = compiled(state, batch)
+        holder["inputs"] = (state, batch)
+        jax.block_until_ready(metrics["loss"])
+      else:
+        jax.block_until_ready(compiled(*holder["inputs"]))
 
     runs[label] = run
   for run in runs.values():
@@ -136,7 +171,8 @@ def main() -> int:
       times[label].append(time.perf_counter() - started)
   median = {label: statistics.median(samples) for label, samples in times.items()}
   print(json.dumps(dict(
-      benchmark="ab_setting", attribute=args.attribute, values=values, size=args.size, batch=args.batch,
+      benchmark="ab_setting", program=args.program, attribute=args.attribute, values=values,
+      size=args.size, batch=args.batch,
       rounds=args.rounds, median_step_s=median, b_over_a=median["b"] / median["a"],
       median_paired_a_minus_b_s=statistics.median(a - b for a, b in zip(times["a"], times["b"])),
       same_program=programs["a"] == programs["b"], programs=programs, step_s=times,
