@@ -51,23 +51,23 @@ def _ffi(qkv, heads: int):
   return call(qkv, heads=np.int64(heads))
 
 
-def _lead_spec(sharding, ndim: int) -> tuple:
-  spec = tuple(sharding.spec) + (None,) * ndim
-  return spec[:ndim - 2]
+def _shardings(mesh, arg_shapes):
+  """(qkv's, (out's, log-sum-exp's)): the leading axes as qkv has them, the
+  rest whole."""
+  (qkv,) = arg_shapes
+  lead = (tuple(qkv.sharding.spec) + (None,) * qkv.ndim)[:qkv.ndim - 2]
+  return (NamedSharding(mesh, PartitionSpec(*lead, None, None)),
+          (NamedSharding(mesh, PartitionSpec(*lead, None, None)),
+           NamedSharding(mesh, PartitionSpec(*lead, None, None, None))))
 
 
 def _infer(heads, mesh, arg_shapes, result_shape):
-  (qkv,) = arg_shapes
-  lead = _lead_spec(qkv.sharding, qkv.ndim)
-  return (NamedSharding(mesh, PartitionSpec(*lead, None, None)),
-          NamedSharding(mesh, PartitionSpec(*lead, None, None, None)))
+  return _shardings(mesh, arg_shapes)[1]
 
 
 def _partition(heads, mesh, arg_shapes, result_shape):
-  (qkv,) = arg_shapes
-  lead = _lead_spec(qkv.sharding, qkv.ndim)
-  return (mesh, lambda qkv: _ffi(qkv, heads), _infer(heads, mesh, arg_shapes, result_shape),
-          (NamedSharding(mesh, PartitionSpec(*lead, None, None)),))
+  qkv_sharding, result_shardings = _shardings(mesh, arg_shapes)
+  return mesh, lambda qkv: _ffi(qkv, heads), result_shardings, (qkv_sharding,)
 
 
 @functools.cache

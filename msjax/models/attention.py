@@ -27,7 +27,7 @@ The recomputation is tied to the incoming gradient (`recompute.after`): left
 free, XLA:CPU ran every layer's `q k^T` during the forward and kept all 12
 (1.08 GB in the ViT-S train step at batch 2). `token_attention` is the form
 the ViT blocks call, on the fused qkv projection and in its layout. Its
-forward on x86-64 CPUs is msjax's own kernel (msjax/kernels/attention_cpu.cc,
+forward on x86-64 CPUs with AVX2 and FMA is msjax's own kernel (msjax/kernels/attention_cpu.cc,
 an XLA FFI custom call: one ViT-S layer at 518x518 0.6x the time of XLA's
 per-head form and 0.88x PyTorch's flash attention); its backward is the one
 here, from the kernel's log-sum-exp.
