@@ -232,9 +232,11 @@ ffi::Error TokenAttentionForward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> qkv
   }
   if (p.tokens == 0 || p.batch == 0) return ffi::Error::Success();
   p.panels = (p.tokens + kTileCols - 1) / kTileCols;
-  std::vector<float> packed(2 * p.batch * heads * p.head_floats() + kTileCols);
-  // 64-byte aligned: each packed row of 16 floats is one cache line.
-  p.packed_k = reinterpret_cast<float*>((reinterpret_cast<uintptr_t>(packed.data()) + 63) & ~uintptr_t{63});
+  // Left uninitialized (PackKeysAndValues writes every float, the padding's
+  // zeros too): zeroing it first was a second pass over 4 MB a call at ViT-S's
+  // batch 1. 64-byte aligned: each packed row of 16 floats is one cache line.
+  std::unique_ptr<float[]> packed(new float[2 * p.batch * heads * p.head_floats() + kTileCols]);
+  p.packed_k = reinterpret_cast<float*>((reinterpret_cast<uintptr_t>(packed.get()) + 63) & ~uintptr_t{63});
   p.packed_v = p.packed_k + p.batch * heads * p.head_floats();
 
   msjax::ParallelFor(pool, p.batch * heads, [&] { return [&](int64_t bh) { PackKeysAndValues(p, bh); }; });
