@@ -6,8 +6,9 @@
 Runs: the 518x518 batch-1 forward against PyTorch (bench/forward.py, float32
 sides), the
 msjax-only sweeps over resolution (392, 518, 728; batch 1) and batch (1, 2, 4;
-518), one ViT-S layer's attention forward (msjax's kernel, XLA's, PyTorch's;
-bench/attention.py, batch 1 and 2), the per-op profile of the one-anchor
+518), one ViT-S layer's attention (msjax's kernels, XLA's, PyTorch's;
+bench/attention.py: the forward at batch 1 and 2, the forward and backward at
+batch 2), the per-op profile of the one-anchor
 forward (bench/xla_profile.py), the
 DPT heads' conv gradients (bench/conv_grad.py), matmul throughput by dtype
 (bench/matmul.py), the train step against PyTorch (bench/train_step.py), its
@@ -43,6 +44,8 @@ def jobs(quick: bool) -> list[tuple[str, list[str]]]:
           + [(name, args + runs) for name, args in sweep]
           + [(f"attention_518_b{batch}", ["attention.py", "--batch", str(batch), "--runs", "3" if quick else "10"])
              for batch in (1, 2)]
+          + [("attention_backward_518_b2", ["attention.py", "--batch", "2", "--backward",
+                                             "--runs", "3" if quick else "10"])]
           + [("profile_forward_518_b1", ["xla_profile.py", "--program", "forward", "--runs", "2" if quick else "3"]),
              ("conv_grad", ["conv_grad.py", "--runs", "2" if quick else "5"]),
              ("matmul", ["matmul.py", "--runs", "2" if quick else "7"]),

@@ -80,15 +80,76 @@ def test_token_attention_forward_rejects_a_head_dim_it_cannot_tile():
     jax.block_until_ready(cpu_attention.token_attention_forward(qkv, 2))
 
 
+def numpy_attention_grad(qkv, d_out, heads):
+  """qkv's gradient `[..., N, 3 * width]` in float64, from the weights
+  normalized directly (not from a log-sum-exp)."""
+  *lead, n, three_width = qkv.shape
+  d = three_width // (3 * heads)
+  parts = np.asarray(qkv, np.float64).reshape(*lead, n, 3, heads, d)
+  q, k, v = (np.moveaxis(parts[..., i, :, :], -2, -3) for i in range(3))  # [..., heads, N, d]
+  d_out = np.moveaxis(np.asarray(d_out, np.float64).reshape(*lead, n, heads, d), -2, -3)
+  logits = q @ np.swapaxes(k, -1, -2) / np.sqrt(d)
+  weights = np.exp(logits - logits.max(-1, keepdims=True))
+  weights /= weights.sum(-1, keepdims=True)
+  d_v = np.swapaxes(weights, -1, -2) @ d_out
+  d_weights = d_out @ np.swapaxes(v, -1, -2)
+  d_logits = weights * (d_weights - (d_weights * weights).sum(-1, keepdims=True)) / np.sqrt(d)
+  grads = np.stack([d_logits @ k, np.swapaxes(d_logits, -1, -2) @ q, d_v], -4)  # [..., 3, heads, N, d]
+  return np.moveaxis(grads, -2, -4).reshape(*lead, n, three_width)
+
+
+@needs_kernels
+@pytest.mark.parametrize("batch, tokens, heads, head_dim", [
+    (1, 1, 1, 16),     # one query and one key
+    (2, 37, 3, 16),    # a key block (48) with padding, queries past a 6-row tile
+    (1, 70, 2, 32),    # two key blocks; one head per thread too few: each head's keys split
+    (2, 150, 2, 64),   # ViT-S's head_dim, past a 96-query chunk
+    (1, 300, 1, 64),   # one head: its 7 key blocks split into groups, their d_q summed
+])
+def test_token_attention_backward_matches_numpy(batch, tokens, heads, head_dim):
+  rng = np.random.default_rng(tokens)
+  qkv = rng.normal(size=(batch, tokens, 3 * heads * head_dim)).astype(np.float32) * 3
+  d_out = rng.normal(size=(batch, tokens, heads * head_dim)).astype(np.float32)
+  out, log_sum_exp = jax.jit(lambda x: cpu_attention.token_attention_forward(x, heads))(qkv)
+  d_qkv = jax.jit(lambda *a: cpu_attention.token_attention_backward(*a, heads))(qkv, out, log_sum_exp, d_out)
+  want = numpy_attention_grad(qkv, d_out, heads)
+  assert d_qkv.shape == want.shape
+  # Gradients up to ~30 here: XLA's own backward is up to 1.8e-4 off the
+  # same float64 reference, the kernel 1.2e-4.
+  np.testing.assert_allclose(d_qkv, want, rtol=0, atol=4e-4)
+
+
+@needs_kernels
+def test_token_attention_backward_under_vmap_with_unbatched_arguments():
+  """A vmap over d_out alone: the other arguments are broadcast to it."""
+  rng = np.random.default_rng(2)
+  qkv = rng.normal(size=(2, 29, 3 * 2 * 16)).astype(np.float32)
+  d_outs = rng.normal(size=(3, 2, 29, 2 * 16)).astype(np.float32)
+  out, log_sum_exp = cpu_attention.token_attention_forward(qkv, 2)
+  backward = lambda d_out: cpu_attention.token_attention_backward(qkv, out, log_sum_exp, d_out, 2)
+  d_qkv = jax.jit(jax.vmap(backward))(d_outs)
+  for d_out, got in zip(d_outs, d_qkv):
+    np.testing.assert_allclose(got, numpy_attention_grad(qkv, d_out, 2), atol=2e-5)
+
+
+@needs_kernels
+def test_token_attention_backward_rejects_mismatched_arguments():
+  qkv = jnp.ones((1, 8, 3 * 2 * 16), jnp.float32)
+  out, log_sum_exp = cpu_attention.token_attention_forward(qkv, 2)
+  with pytest.raises(Exception, match="out, d_out or log_sum_exp does not match qkv"):
+    jax.block_until_ready(cpu_attention.token_attention_backward(qkv, out, log_sum_exp, out[:, :4], 2))
+
+
 def _compiled(fn, *args):
   jax.clear_caches()  # the custom_vjp's traces are cached per function
   return jax.jit(fn).lower(*args).compile()
 
 
 @needs_kernels
-def test_model_attention_uses_the_kernel_and_matches_xla(monkeypatch):
-  """token_attention's value and gradient (the backward stays XLA's, from the
-  kernel's log-sum-exp) with the kernel against the same without it."""
+def test_model_attention_uses_the_kernels_and_matches_xla(monkeypatch):
+  """token_attention's value and gradient with both kernels, with the
+  forward's alone (XLA's backward from the kernel's log-sum-exp), and with
+  neither: the custom calls where they should be, the same values."""
   rng = np.random.default_rng(1)
   heads, head_dim = 2, 32
   qkv = jnp.asarray(rng.normal(size=(2, 53, 3 * heads * head_dim)) * 2, jnp.float32)
@@ -99,21 +160,29 @@ def test_model_attention_uses_the_kernel_and_matches_xla(monkeypatch):
     return out, vjp(d_out)[0]
 
   results = {}
-  for enabled in (True, False):
-    monkeypatch.setattr(cpu_attention, "ENABLED", enabled)
-    compiled = _compiled(value_and_grad, qkv)
-    assert ("msjax_token_attention_forward" in compiled.as_text()) == enabled
-    results[enabled] = compiled(qkv)
-  for kernel, xla in zip(results[True], results[False]):
-    np.testing.assert_allclose(kernel, xla, atol=2e-5)
-  np.testing.assert_allclose(results[True][0], numpy_attention(np.asarray(qkv), heads)[0], atol=2e-5)
+  for forward, backward in ((True, True), (True, False), (False, True)):
+    monkeypatch.setattr(cpu_attention, "ENABLED", forward)
+    monkeypatch.setattr(cpu_attention, "BACKWARD", backward)
+    text = (compiled := _compiled(value_and_grad, qkv)).as_text()
+    assert ("msjax_token_attention_forward" in text) == forward
+    assert ("msjax_token_attention_backward" in text) == (forward and backward)
+    results[forward, backward] = compiled(qkv)
+  xla = results[False, True]
+  for kernels in (results[True, True], results[True, False]):
+    for got, want in zip(kernels, xla):
+      np.testing.assert_allclose(got, want, atol=3e-5)
+  want_out = numpy_attention(np.asarray(qkv), heads)[0]
+  np.testing.assert_allclose(results[True, True][0], want_out, atol=2e-5)
+  np.testing.assert_allclose(results[True, True][1], numpy_attention_grad(np.asarray(qkv), np.asarray(d_out), heads),
+                             atol=1e-4)
 
 
 @needs_kernels
 def test_bfloat16_keeps_xla_attention():
   qkv = jnp.ones((1, 8, 3 * 2 * 16), jnp.bfloat16)
   assert not cpu_attention.supported(qkv, 2)
-  assert "msjax_token_attention_forward" not in _compiled(lambda t: token_attention(t, 2), qkv).as_text()
+  text = _compiled(lambda t: jax.vjp(lambda x: token_attention(x, 2), t)[1](t[..., :32])[0], qkv).as_text()
+  assert "msjax_token_attention" not in text
 
 
 _SHARDED = """
@@ -123,23 +192,27 @@ from msjax.models.attention import token_attention
 mesh = Mesh(np.array(jax.devices()), ("data",))
 qkv = np.random.default_rng(0).normal(size=(4, 37, 3 * 2 * 16)).astype(np.float32)
 sharded = jax.device_put(qkv, NamedSharding(mesh, P("data")))
-compiled = jax.jit(lambda t: token_attention(t, 2)).lower(sharded).compile()
+value_and_grad = jax.value_and_grad(lambda t: jnp.sum(token_attention(t, 2) ** 2))
+compiled = jax.jit(lambda t: (token_attention(t, 2), value_and_grad(t)[1])).lower(sharded).compile()
 text = compiled.as_text()
-out = compiled(sharded)
-alone = jax.jit(lambda t: token_attention(t, 2))(qkv)
-print(text.count('custom_call_target="msjax_token_attention_forward"'), "all-gather" in text,
-      out.sharding.spec == P("data"), float(jnp.abs(out - alone).max()))
+out, grad = compiled(sharded)
+alone, alone_grad = jax.jit(lambda t: (token_attention(t, 2), value_and_grad(t)[1]))(qkv)
+print(text.count('custom_call_target="msjax_token_attention_forward"'),
+      text.count('custom_call_target="msjax_token_attention_backward"'), "all-gather" in text,
+      out.sharding.spec == P("data") and grad.sharding.spec == P("data"),
+      max(float(jnp.abs(out - alone).max()), float(jnp.abs(grad - alone_grad).max())))
 """
 
 
 @needs_kernels
-def test_a_batch_sharded_jit_runs_the_kernel_on_each_devices_part():
-  """Over 2 CPU devices: each runs the kernel on its half of the batch (no
-  all-gather of qkv), and the output stays sharded, with the same values."""
+def test_a_batch_sharded_jit_runs_the_kernels_on_each_devices_part():
+  """Over 2 CPU devices: each runs the kernels on its half of the batch (no
+  all-gather of qkv), and the output and qkv's gradient stay sharded, with
+  the same values."""
   done = _fresh_process(_SHARDED, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
-  count, gathered, sharded, diff = done.stdout.split()
-  assert (count, gathered, sharded) == ("1", "False", "True"), done.stdout
-  assert float(diff) < 1e-6
+  forward, backward, gathered, sharded, diff = done.stdout.split()
+  assert (forward, backward, gathered, sharded) == ("1", "1", "False", "True"), done.stdout
+  assert float(diff) < 1e-5
 
 
 def _fresh_process(code, **env):

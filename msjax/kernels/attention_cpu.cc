@@ -16,8 +16,6 @@
 // reads from L1. A block sees all keys at once, so the softmax is exact, not
 // flash attention's running rescale.
 
-#include <immintrin.h>
-
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -25,78 +23,20 @@
 #include <vector>
 
 #include "msjax/kernels/parallel_for.h"
+#include "msjax/kernels/simd.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
 
 namespace {
 
-constexpr int64_t kTileRows = 6;    // queries per register tile
-constexpr int64_t kLanes = 8;       // floats per AVX2 vector
-constexpr int64_t kTileCols = 16;   // keys (logits) or channels (output) per register tile
+using msjax::kLanes;
+using msjax::kTileCols;
+using msjax::kTileRows;
+using msjax::Tile;
+
 constexpr int64_t kBlockRows = 24;  // queries per block: 4 tiles share each k panel
 constexpr int64_t kKeyChunk = 128;  // keys per pass of the weights x v product: v's rows in L1
-
-// 2^x for x <= 0, to ~2 ulp: 2^round(x) times a degree-7 polynomial of the
-// fraction in [-0.5, 0.5]. Below -126 it returns 2^-126 times that, which a
-// sum of positive weights (the largest is 1) cannot tell from 0.
-inline __m256 Exp2NonPositive(__m256 x) {
-  x = _mm256_max_ps(x, _mm256_set1_ps(-126.0f));
-  const __m256 n = _mm256_round_ps(x, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
-  const __m256 f = _mm256_sub_ps(x, n);
-  // ln(2)^k / k!, k = 7 .. 1: e^(f ln 2).
-  __m256 p = _mm256_set1_ps(1.5252733804059840e-05f);
-  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(1.5403530393381608e-04f));
-  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(1.3333558146428443e-03f));
-  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(9.6181291076284772e-03f));
-  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(5.5504108664821580e-02f));
-  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(2.4022650695910071e-01f));
-  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(6.9314718055994531e-01f));
-  p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(1.0f));
-  const __m256i exponent = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23);
-  return _mm256_mul_ps(p, _mm256_castsi256_ps(exponent));
-}
-
-inline float HorizontalMax(__m256 x) {
-  __m128 m = _mm_max_ps(_mm256_castps256_ps128(x), _mm256_extractf128_ps(x, 1));
-  m = _mm_max_ps(m, _mm_movehl_ps(m, m));
-  m = _mm_max_ss(m, _mm_movehdup_ps(m));
-  return _mm_cvtss_f32(m);
-}
-
-inline float HorizontalSum(__m256 x) {
-  __m128 s = _mm_add_ps(_mm256_castps256_ps128(x), _mm256_extractf128_ps(x, 1));
-  s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-  s = _mm_add_ss(s, _mm_movehdup_ps(s));
-  return _mm_cvtss_f32(s);
-}
-
-// The register tile of both products, for the 6 rows of a tile:
-// c[r][0..16) = sum_{t < count} a[r * a_stride + t] b[t * b_stride + 0..16),
-// written over c (row stride c_stride) or added to it (`accumulate`).
-// The logits: a = q, b = a k panel, t over head_dim; the output: a = the
-// weights, b = v's 16-channel rows, t over keys.
-inline void Tile(const float* a, int64_t a_stride, const float* b, int64_t b_stride, int64_t count,
-                 float* c, int64_t c_stride, bool accumulate) {
-  __m256 acc[kTileRows][2];
-  for (int64_t r = 0; r < kTileRows; ++r) {
-    acc[r][0] = accumulate ? _mm256_loadu_ps(c + r * c_stride) : _mm256_setzero_ps();
-    acc[r][1] = accumulate ? _mm256_loadu_ps(c + r * c_stride + kLanes) : _mm256_setzero_ps();
-  }
-  for (int64_t t = 0; t < count; ++t) {
-    const __m256 b0 = _mm256_loadu_ps(b + t * b_stride);
-    const __m256 b1 = _mm256_loadu_ps(b + t * b_stride + kLanes);
-    for (int64_t r = 0; r < kTileRows; ++r) {
-      const __m256 art = _mm256_broadcast_ss(a + r * a_stride + t);
-      acc[r][0] = _mm256_fmadd_ps(art, b0, acc[r][0]);
-      acc[r][1] = _mm256_fmadd_ps(art, b1, acc[r][1]);
-    }
-  }
-  for (int64_t r = 0; r < kTileRows; ++r) {
-    _mm256_storeu_ps(c + r * c_stride, acc[r][0]);
-    _mm256_storeu_ps(c + r * c_stride + kLanes, acc[r][1]);
-  }
-}
 
 struct Problem {
   const float* qkv;
@@ -157,7 +97,7 @@ void QueryBlock(const Problem& p, int64_t item, Scratch& scratch) {
   const float* packed = p.packed_k + bh * p.head_floats();
   for (int64_t panel = 0; panel < p.panels; ++panel) {
     for (int64_t t = 0; t < tiles; ++t) {
-      Tile(q + t * kTileRows * p.dim, p.dim, packed + panel * p.dim * kTileCols, kTileCols, p.dim,
+      Tile(q + t * kTileRows * p.dim, p.dim, 1, packed + panel * p.dim * kTileCols, kTileCols, p.dim,
            logits + t * kTileRows * stride + panel * kTileCols, stride, /*accumulate=*/false);
     }
   }
@@ -173,18 +113,18 @@ void QueryBlock(const Problem& p, int64_t item, Scratch& scratch) {
     float* row = logits + r * stride;
     __m256 peak8 = _mm256_set1_ps(-INFINITY);
     for (int64_t j = 0; j < vector_end; j += kLanes) peak8 = _mm256_max_ps(peak8, _mm256_loadu_ps(row + j));
-    float peak = HorizontalMax(peak8);
+    float peak = msjax::HorizontalMax(peak8);
     for (int64_t j = vector_end; j < p.tokens; ++j) peak = std::max(peak, row[j]);
     // (logit - peak) first: exact for the logits near the peak, the weights
     // that matter most.
     const __m256 a = _mm256_set1_ps(to_exp2), peak8_all = _mm256_set1_ps(peak);
     __m256 sum8 = _mm256_setzero_ps();
     for (int64_t j = 0; j < vector_end; j += kLanes) {
-      const __m256 w = Exp2NonPositive(_mm256_mul_ps(_mm256_sub_ps(_mm256_loadu_ps(row + j), peak8_all), a));
+      const __m256 w = msjax::Exp2NonPositive(_mm256_mul_ps(_mm256_sub_ps(_mm256_loadu_ps(row + j), peak8_all), a));
       _mm256_storeu_ps(row + j, w);
       sum8 = _mm256_add_ps(sum8, w);
     }
-    float sum = HorizontalSum(sum8);
+    float sum = msjax::HorizontalSum(sum8);
     for (int64_t j = vector_end; j < p.tokens; ++j) {
       row[j] = std::exp2((row[j] - peak) * to_exp2);
       sum += row[j];
@@ -200,7 +140,7 @@ void QueryBlock(const Problem& p, int64_t item, Scratch& scratch) {
     for (int64_t channel = 0; channel < p.dim; channel += kTileCols) {
       const float* v = v_slices + (channel / kTileCols * stride + key) * kTileCols;
       for (int64_t t = 0; t < tiles; ++t) {
-        Tile(logits + t * kTileRows * stride + key, stride, v, kTileCols, keys,
+        Tile(logits + t * kTileRows * stride + key, stride, 1, v, kTileCols, keys,
              out + t * kTileRows * p.dim + channel, p.dim, /*accumulate=*/true);
       }
     }

@@ -26,9 +26,10 @@ import warnings
 
 import jax
 
-SOURCES = ("attention_cpu.cc",)
-HEADERS = ("parallel_for.h",)
-TARGETS = {"msjax_token_attention_forward": "MsjaxTokenAttentionForward"}
+SOURCES = ("attention_cpu.cc", "attention_backward_cpu.cc")
+HEADERS = ("parallel_for.h", "simd.h")
+TARGETS = {"msjax_token_attention_forward": "MsjaxTokenAttentionForward",
+           "msjax_token_attention_backward": "MsjaxTokenAttentionBackward"}
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-mavx2", "-mfma")
 _HERE = os.path.dirname(os.path.abspath(__file__))
 

@@ -230,14 +230,23 @@ def _token_forward(qkv, heads, per_head_on_cpu):
 
 
 def _token_attention_bwd(heads, per_head_on_cpu, residuals, d_out):
-  qkv, out, log_sum_exp = residuals
-  # `_gradients` ties q, k and v to d_out, so the split is not the forward's:
-  # else XLA merged the two and kept the forward's q and k besides qkv.
-  grads = _gradients(*_split_heads(qkv, heads), _unmerge_heads(out, heads), log_sum_exp,
-                     _unmerge_heads(d_out, heads), per_head_on_cpu)
-  b, n, three_width = qkv.shape
-  d_qkv = _merge_heads(jnp.stack(grads))  # [3, B, N, width]
-  return (jnp.moveaxis(d_qkv, 0, 2).reshape(b, n, three_width),)
+  """qkv's gradient: on CPU msjax's kernel where it runs
+  (msjax/kernels/attention_backward_cpu.cc: one ViT-S layer's backward at
+  518x518, batch 2, 0.83x the time of XLA's per-head form), else XLA's."""
+  def xla(qkv, out, log_sum_exp, d_out):
+    # `_gradients` ties q, k and v to d_out, so the split is not the forward's:
+    # else XLA merged the two and kept the forward's q and k besides qkv.
+    grads = _gradients(*_split_heads(qkv, heads), _unmerge_heads(out, heads), log_sum_exp,
+                       _unmerge_heads(d_out, heads), per_head_on_cpu)
+    b, n, three_width = qkv.shape
+    d_qkv = _merge_heads(jnp.stack(grads))  # [3, B, N, width]
+    return jnp.moveaxis(d_qkv, 0, 2).reshape(b, n, three_width)
+  qkv = residuals[0]
+  if (per_head_on_cpu and cpu_attention.BACKWARD and cpu_attention.supported(qkv, heads)
+      and d_out.dtype == jnp.float32):
+    kernel = lambda *args: cpu_attention.token_attention_backward(*args, heads)
+    return (lax.platform_dependent(*residuals, d_out, cpu=kernel, default=xla),)
+  return (xla(*residuals, d_out),)
 
 
 _token_attention.defvjp(_token_attention_fwd, _token_attention_bwd)
