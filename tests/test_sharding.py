@@ -1,4 +1,4 @@
-"""The fsdp rule; two train steps and a NaN batch on (data=8), (data=4, fsdp=2) and (data=1).
+"""The fsdp rule; two train steps and a NaN batch on (data=8), (data=4, fsdp=2) and (data=1); Auto and Explicit mesh axes.
 
 The multi-device part runs this file as a script in a subprocess with 8 fake
 CPU devices (the device count is fixed when jax starts), and compares here.
@@ -148,3 +148,38 @@ def test_anchor_draw_does_not_depend_on_the_device_count(mesh_results):
 
 if __name__ == "__main__":
   _worker(sys.argv[1])
+
+
+_MESH_KINDS = """
+import sys, jax, jax.numpy as jnp, numpy as np
+from jax.sharding import AxisType, NamedSharding, PartitionSpec as P
+sys.path.insert(0, {tests!r})
+from inference_fixtures import INPUT_SIZE, random_params, tiny_model_config
+from msjax import models
+config = tiny_model_config()
+model, params = models.build_model(config), random_params(config)
+images = np.random.default_rng(0).normal(size=(2, INPUT_SIZE, INPUT_SIZE, 3)).astype(np.float32)
+forward = jax.jit(lambda x: model.apply({{"params": params}}, x, jnp.zeros((2,), jnp.int32)))
+alone = forward(images)
+for axis_type in (AxisType.Auto, AxisType.Explicit):
+  mesh = jax.make_mesh((2,), ("data",), axis_types=(axis_type,))
+  with jax.set_mesh(mesh):
+    try:
+      out = forward(jax.device_put(images, NamedSharding(mesh, P("data"))))
+      print(axis_type.name, max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(alone))))
+    except ValueError as error:
+      print(axis_type.name, "ValueError:", str(error).splitlines()[0])
+"""
+
+
+def test_models_run_on_auto_axes_and_say_so_on_explicit_ones():
+  """jax.make_mesh's default axes are Explicit (jax 0.10), which msjax's
+  layers do not support: one clear error there, and the same values as
+  unsharded on the same mesh with Auto axes (two fake CPU devices)."""
+  code = _MESH_KINDS.format(tests=os.path.dirname(os.path.abspath(__file__)))
+  done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                        env={**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+                             "JAX_PLATFORMS": "cpu"})
+  auto, explicit = done.stdout.strip().splitlines()
+  assert auto.startswith("Auto ") and float(auto.split()[1]) < 1e-5, done.stdout
+  assert explicit.startswith("Explicit ValueError: images: sharded over a mesh with Explicit axes"), done.stdout

@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import Any, Sequence
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 from msjax.models import layers, matmul
@@ -171,6 +172,14 @@ class Block(nn.Module):
     return x + mlp(x, norm("norm2"), LayerScale(name="ls2")(d))
 
 
+def _on_explicit_axes(x) -> bool:
+  """Whether x's type names a mesh with Explicit axes: there every op
+  needs its operands' shardings to agree, which msjax's layers (written for
+  Auto axes, where XLA propagates them) do not arrange."""
+  mesh = getattr(getattr(jax.typeof(x), "sharding", None), "mesh", None)
+  return any(axis == jax.sharding.AxisType.Explicit for axis in getattr(mesh, "axis_types", ()))
+
+
 class DINOv2(nn.Module):
   """Returns the normed patch tokens of the tapped blocks, `taps` 0-based.
 
@@ -195,6 +204,11 @@ class DINOv2(nn.Module):
     if height % PATCH or width % PATCH:
       raise ValueError(f"images: height and width must be multiples of {PATCH}, "
                        f"got {height}x{width}")
+    if _on_explicit_axes(images):
+      raise ValueError(
+          "images: sharded over a mesh with Explicit axes (jax.make_mesh's default, under jax.set_mesh); "
+          "msjax's models run under Auto axes: msjax.parallel.make_mesh, or jax.make_mesh(..., "
+          "axis_types=(jax.sharding.AxisType.Auto,) * len(axis_names))")
     if max(self.taps) != self.depth - 1:
       # Blocks after the last tap would be weights that never run.
       raise ValueError(f"encoder taps {tuple(self.taps)}: the last tap must be the "
