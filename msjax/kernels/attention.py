@@ -11,9 +11,8 @@ qkv's gradient, what that module's per-head backward returns. Only where
 `supported(qkv, heads)`: the caller keeps XLA's form otherwise.
 
 In a jit sharded over several CPU devices each device runs the kernels on
-its own part of the leading (batch) axes: the sharding rules say the other
-axes are never split, so XLA neither gathers the batch nor splits a head.
-Under vmap the vmap axis joins the leading axes: one call.
+its own part of the leading (batch) axes, and under vmap the vmap axis joins
+them (msjax/kernels/batched.py).
 """
 
 from __future__ import annotations
@@ -23,10 +22,8 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.experimental.custom_partitioning import custom_partitioning
-from jax.sharding import NamedSharding, PartitionSpec
-
 from msjax.kernels import library
+from msjax.kernels.batched import batched
 
 # Read when a program is traced: False keeps XLA's ops (an A/B in one
 # process). BACKWARD alone keeps XLA's backward behind the kernel's forward.
@@ -81,49 +78,6 @@ def _ffi(kind, heads: int, *args):
   return out if kind == _FORWARD else out[0]
 
 
-def _whole_but_leading(mesh, lead, ndim):
-  return NamedSharding(mesh, PartitionSpec(*lead, *(None,) * (ndim - len(lead))))
-
-
-def _shardings(kind, mesh, arg_shapes):
-  """(the arguments', the results'): the leading axes as qkv has them, the
-  rest whole."""
-  qkv = arg_shapes[0]
-  lead = (tuple(qkv.sharding.spec) + (None,) * qkv.ndim)[:qkv.ndim - 2]
-  args = tuple(_whole_but_leading(mesh, lead, x.ndim) for x in arg_shapes)
-  if kind == _FORWARD:
-    return args, (_whole_but_leading(mesh, lead, qkv.ndim), _whole_but_leading(mesh, lead, qkv.ndim + 1))
-  return args, _whole_but_leading(mesh, lead, qkv.ndim)
-
-
-def _infer(kind, heads, mesh, arg_shapes, result_shape):
-  return _shardings(kind, mesh, arg_shapes)[1]
-
-
-def _partition(kind, heads, mesh, arg_shapes, result_shape):
-  arg_shardings, result_shardings = _shardings(kind, mesh, arg_shapes)
-  return mesh, functools.partial(_ffi, kind, heads), result_shardings, arg_shardings
-
-
 @functools.cache
 def _vmappable(kind, heads: int):
-  @custom_partitioning
-  def sharded(*args):
-    return _ffi(kind, heads, *args)
-
-  sharded.def_partition(
-      partition=functools.partial(_partition, kind, heads),
-      infer_sharding_from_operands=functools.partial(_infer, kind, heads),
-      sharding_rule=_SHARDING_RULES[kind],
-      need_replication_factors=("n", "c", "d", "h", "o"))
-
-  @jax.custom_batching.custom_vmap
-  def call(*args):
-    return sharded(*args)
-
-  @call.def_vmap
-  def _(axis_size, in_batched, *args):  # the vmap axis is one more leading axis
-    args = [x if batched else jnp.broadcast_to(x, (axis_size, *x.shape)) for x, batched in zip(args, in_batched)]
-    return call(*args), (True, True) if kind == _FORWARD else True
-
-  return call
+  return batched(functools.partial(_ffi, kind, heads), _SHARDING_RULES[kind], core_rank=2)

@@ -1,0 +1,75 @@
+"""An FFI call over leading (batch) axes, as msjax's CPU kernels take them.
+
+Every argument and result of such a kernel has the same leading axes, any
+number of them, and the kernel folds them into one batch. `batched(fn,
+rule, core_rank)` wraps `fn(*args)` (the `jax.ffi.ffi_call`):
+
+- under vmap (`custom_vmap`) the vmap axis becomes one more leading axis:
+  one call, with unbatched arguments broadcast to it;
+- in a jit sharded over several devices (`custom_partitioning`) each device
+  runs the kernel on its own part of the leading axes. `rule` (an einsum-like
+  sharding rule, "..." for the leading axes) names the other axes, and none
+  of them is ever split: left to XLA, the custom call had the whole batch
+  gathered to every device.
+
+`core_rank` is the number of the first argument's axes after the leading
+ones.
+"""
+
+from __future__ import annotations
+
+import functools
+import re
+
+import jax
+import jax.numpy as jnp
+from jax.experimental.custom_partitioning import custom_partitioning
+from jax.sharding import NamedSharding, PartitionSpec
+
+
+def batched(fn, rule: str, core_rank: int):
+  @custom_partitioning
+  def sharded(*args):
+    return fn(*args)
+
+  sharded.def_partition(
+      partition=functools.partial(_partition, fn, core_rank),
+      infer_sharding_from_operands=functools.partial(_infer, core_rank),
+      sharding_rule=rule,
+      # In the order the rule names them: the verifier wants them sorted so.
+      need_replication_factors=tuple(dict.fromkeys(re.findall(r"\b[a-z]\b", rule))))
+
+  @jax.custom_batching.custom_vmap
+  def call(*args):
+    return sharded(*args)
+
+  @call.def_vmap
+  def _(axis_size, in_batched, *args):
+    args = [x if is_batched else jnp.broadcast_to(x, (axis_size, *x.shape))
+            for x, is_batched in zip(args, in_batched)]
+    out = call(*args)
+    return out, jax.tree.map(lambda _: True, out)
+
+  return call
+
+
+def _whole_but_leading(mesh, lead, ndim):
+  return NamedSharding(mesh, PartitionSpec(*lead, *(None,) * (ndim - len(lead))))
+
+
+def _shardings(core_rank, mesh, arg_shapes, result_shape):
+  """(the arguments', the results'): the leading axes as the first argument
+  has them, the rest whole."""
+  first = arg_shapes[0]
+  lead = (tuple(first.sharding.spec) + (None,) * first.ndim)[:first.ndim - core_rank]
+  args = tuple(_whole_but_leading(mesh, lead, x.ndim) for x in arg_shapes)
+  return args, jax.tree.map(lambda r: _whole_but_leading(mesh, lead, len(r.shape)), result_shape)
+
+
+def _infer(core_rank, mesh, arg_shapes, result_shape):
+  return _shardings(core_rank, mesh, arg_shapes, result_shape)[1]
+
+
+def _partition(fn, core_rank, mesh, arg_shapes, result_shape):
+  arg_shardings, result_shardings = _shardings(core_rank, mesh, arg_shapes, result_shape)
+  return mesh, fn, result_shardings, arg_shardings
