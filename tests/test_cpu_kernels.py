@@ -1,5 +1,6 @@
-"""msjax's CPU kernels (msjax/kernels): values against NumPy, the model's use
-of them against XLA's ops, and the fallback where they cannot be built."""
+"""msjax's CPU kernels (msjax/kernels: the attention forward and backward, the
+conv kernel gradient): values against NumPy, the model's use of them against
+XLA's ops, sharded jits, and the fallback where they cannot be built."""
 
 import os
 import subprocess
@@ -11,8 +12,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jax import lax
+
 from msjax.kernels import attention as cpu_attention
+from msjax.kernels import conv as cpu_conv
 from msjax.kernels import library
+from msjax.models import conv
 from msjax.models.attention import token_attention
 
 # Skipped only where the CPU (or MSJAX_CPU_KERNELS=0) rules the kernels out;
@@ -268,3 +273,94 @@ def test_the_library_is_built_once_per_source(tmp_path):
   assert second == first and os.stat(second).st_mtime_ns == stamp
   assert first.startswith(str(tmp_path))
 
+
+
+def numpy_kernel_gradient(x, dy, kh, kw, padding):
+  """dK[i, j] = sum over the leading axes, h and w of x_pad[..., h + i, w + j, :]^T dy[..., h, w, :]."""
+  x = np.asarray(x, np.float64).reshape(-1, *x.shape[-3:])
+  dy = np.asarray(dy, np.float64).reshape(-1, *dy.shape[-3:])
+  xp = np.pad(x, ((0, 0), *padding, (0, 0)))
+  ho, wo = dy.shape[1:3]
+  out = np.zeros((kh, kw, x.shape[-1], dy.shape[-1]))
+  for i in range(kh):
+    for j in range(kw):
+      out[i, j] = np.einsum("bhwc,bhwd->cd", xp[:, i:i + ho, j:j + wo], dy)
+  return out
+
+
+@needs_kernels
+@pytest.mark.parametrize("shape, kernel_hw, padding, out_channels", [
+    ((1, 5, 7, 2), (3, 3), ((1, 1), (1, 1)), 16),     # kw * C_in = 6: one row tile
+    ((2, 9, 11, 32), (3, 3), ((1, 1), (1, 1)), 32),   # the DPT output convs' channels
+    ((3, 17, 19, 48), (3, 3), ((1, 1), (1, 1)), 64),  # layer1_rn's; more rows than a work item
+    ((2, 20, 13, 6), (1, 1), ((0, 0), (0, 0)), 16),   # one tap
+    ((1, 10, 12, 16), (3, 3), ((0, 2), (2, 0)), 32),  # uneven padding
+    ((2, 3, 4, 5, 6), (3, 2), ((1, 0), (0, 1)), 16),  # two leading axes, an uneven kernel
+])
+def test_conv_kernel_gradient_matches_numpy(shape, kernel_hw, padding, out_channels):
+  rng = np.random.default_rng(sum(shape))
+  kh, kw = kernel_hw
+  x = rng.normal(size=shape).astype(np.float32)
+  ho, wo = shape[-3] + sum(padding[0]) - kh + 1, shape[-2] + sum(padding[1]) - kw + 1
+  dy = rng.normal(size=(*shape[:-3], ho, wo, out_channels)).astype(np.float32)
+  kernel_shape = (kh, kw, shape[-1], out_channels)
+  assert cpu_conv.supported(x, dy, kernel_shape, padding)
+  got = jax.jit(lambda x, dy: cpu_conv.kernel_gradient(x, dy, kernel_shape, padding))(x, dy)
+  want = numpy_kernel_gradient(x, dy, kh, kw, padding)
+  # Sums of up to ~2000 products of N(0, 1) values, ~45 in size: float32's
+  # rounding, 3e-5 off at most here.
+  np.testing.assert_allclose(got, want, rtol=0, atol=1e-4 * max(1.0, np.abs(want).max() / 10))
+
+
+@needs_kernels
+def test_conv_kernel_gradient_rejects_channels_it_cannot_tile():
+  x, dy = jnp.ones((1, 4, 4, 3), jnp.float32), jnp.ones((1, 4, 4, 8), jnp.float32)
+  assert not cpu_conv.supported(x, dy, (3, 3, 3, 8), ((1, 1), (1, 1)))
+  with pytest.raises(Exception, match="kw \\* C_in must be a multiple of 6 and C_out of 16"):
+    jax.block_until_ready(cpu_conv.kernel_gradient(x, dy, (3, 3, 3, 8), ((1, 1), (1, 1))))
+
+
+@needs_kernels
+def test_model_conv_uses_the_kernel_gradient_and_matches_xla(monkeypatch):
+  """conv2d's gradients with the kernel and with the XLA form, against
+  XLA's own autodiff of the convolution."""
+  rng = np.random.default_rng(3)
+  x = jnp.asarray(rng.normal(size=(2, 23, 29, 32)), jnp.float32)
+  kernel = jnp.asarray(rng.normal(size=(3, 3, 32, 16)) * 0.1, jnp.float32)
+  dy = jnp.asarray(rng.normal(size=(2, 23, 29, 16)), jnp.float32)
+  padding = ((1, 1), (1, 1))
+  gradients = lambda x, k: jax.vjp(lambda x, k: conv.conv2d(x, k, padding), x, k)[1](dy)
+  want = jax.vjp(lambda x, k: lax.conv_general_dilated(x, k, (1, 1), padding, dimension_numbers=(
+      "NHWC", "HWIO", "NHWC")), x, kernel)[1](dy)
+  for enabled in (True, False):
+    monkeypatch.setattr(cpu_conv, "ENABLED", enabled)
+    compiled = _compiled(gradients, x, kernel)
+    assert ("msjax_conv_kernel_gradient" in compiled.as_text()) == enabled
+    for got, expected in zip(compiled(x, kernel), want):
+      np.testing.assert_allclose(got, expected, rtol=0, atol=1e-4 * float(jnp.abs(expected).max()))
+
+
+_SHARDED_CONV = """
+import jax, jax.numpy as jnp, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from msjax.models import conv
+mesh = Mesh(np.array(jax.devices()), ("data",))
+rng = np.random.default_rng(0)
+x = rng.normal(size=(4, 13, 11, 32)).astype(np.float32)
+kernel = (rng.normal(size=(3, 3, 32, 16)) * 0.1).astype(np.float32)
+grad = jax.jit(jax.grad(lambda x, k: jnp.sum(conv.conv2d(x, k, ((1, 1), (1, 1))) ** 2), argnums=1))
+sharded = jax.device_put(x, NamedSharding(mesh, P("data")))
+text = grad.lower(sharded, kernel).compile().as_text()
+diff = float(jnp.abs(grad(sharded, kernel) - grad(x, kernel)).max())
+print(text.count('custom_call_target="msjax_conv_kernel_gradient"'), "all-gather" in text, "all-reduce" in text, diff)
+"""
+
+
+@needs_kernels
+def test_a_batch_sharded_conv_gradient_runs_the_kernel_on_each_devices_part():
+  """Over 2 CPU devices: each runs the kernel on its own images, and their
+  kernel gradients are summed by one all-reduce: x is never gathered."""
+  done = _fresh_process(_SHARDED_CONV, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+  count, gathered, reduced, diff = done.stdout.split()
+  assert (count, gathered, reduced) == ("1", "False", "True"), done.stdout
+  assert float(diff) < 1e-3

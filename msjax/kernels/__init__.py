@@ -1,7 +1,13 @@
 """msjax's own CPU kernels, XLA FFI custom calls where XLA:CPU's ops were
 measured slower (docs/BENCHMARKS.md).
 
-- `attention_cpu.cc` / `attention.py`: a ViT block's attention forward.
+- `attention_cpu.cc`, `attention_backward_cpu.cc` / `attention.py`: a ViT
+  block's attention forward and backward (`simd.h`: the register tile and
+  exp2 they share; `parallel_for.h`: their work split over XLA's threads).
+- `conv_kernel_gradient_cpu.cc` / `conv.py`: a stride-1 conv's kernel
+  gradient (the DPT heads' 3x3 convs).
+- `batched.py`: the vmap and sharding rules of an FFI call over leading
+  batch axes, which every kernel here has.
 
 `library.py` compiles them on first use and falls back to XLA's ops, with
 one warning, where they cannot be built; `MSJAX_CPU_KERNELS=0` turns them

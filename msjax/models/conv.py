@@ -20,8 +20,12 @@ its operands from memory, and on this machine memory, not arithmetic, was
 the limit. The forward and the input gradient stay XLA's: they run at the
 forward's speed.
 
-Only on CPU (`lax.platform_dependent`), and only for maps of at least
-`MIN_CHUNKS` chunks per image; elsewhere the kernel gradient is XLA's.
+On x86-64 CPUs with AVX2 and FMA, msjax's own kernel
+(msjax/kernels/conv_kernel_gradient_cpu.cc) replaces this form where the
+channels fit its register tile (kw * C_in a multiple of 6, C_out of 16: all
+of the DPT heads' 3x3 convs). Elsewhere on CPU (`lax.platform_dependent`)
+this form runs for maps of at least `MIN_CHUNKS` chunks per image; smaller
+maps and GPUs and TPUs keep XLA's kernel gradient.
 
 `Conv` is a drop-in for `flax.linen.Conv` with stride 1: the same parameter
 names, shapes and initializers, so checkpoints and the DAv2 converter do
@@ -40,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from msjax.kernels import conv as cpu_conv
 from msjax.models import recompute
 
 CHUNK_BYTES = 1024 * 1024  # one chunk of the stacked x per kernel-gradient step: in L2 with its dy
@@ -130,6 +135,12 @@ def _conv2d_bwd(padding, in_loop, residuals, dy):
   x, kernel = residuals
   dx = input_gradient(dy, kernel, padding)
   xla_gradient = lambda x, dy: jax.vjp(lambda k: _conv(x, k, padding), kernel)[1](dy)[0]
+  if cpu_conv.supported(x, dy, kernel.shape, padding):
+    # msjax's kernel (msjax/kernels/conv_kernel_gradient_cpu.cc) at every
+    # map size: 0.3-0.5x the time of the XLA form below at the DPT heads'
+    # shapes, batch 2. It reads x as it is, so nothing waits for dy.
+    kernel_gradient_cpu = lambda x, dy: cpu_conv.kernel_gradient(x, dy, kernel.shape, padding).astype(kernel.dtype)
+    return dx, lax.platform_dependent(x, dy, cpu=kernel_gradient_cpu, default=xla_gradient)
   if not in_loop and x.shape[1] * x.shape[2] < MIN_CHUNKS * _chunk_rows(kernel.shape[0] * x.shape[-1]):
     return dx, xla_gradient(x, dy)  # a small map: XLA's is as fast (bench/conv_grad.py)
   # In a loop body the map is a band (output_layers.BAND_BYTES): as one chunk,

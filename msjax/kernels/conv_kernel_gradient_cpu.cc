@@ -1,0 +1,157 @@
+// The kernel gradient of a stride-1 2-D convolution on x86-64 CPUs (AVX2,
+// FMA), as an XLA FFI custom call: msjax/kernels/conv.py is its JAX side.
+//
+// x [..., H, W, C] and the output gradient dy [..., Ho, Wo, D] (channels
+// last), with the conv's zero padding `top` and `left` (bottom and right
+// follow from Ho = H + top + bottom - kh + 1, likewise Wo) -> dK per image
+// [..., kh, kw, C, D]:
+//   dK[i, j, c, d] = sum_{y, x} x_pad[y + i, x + j, c] dy[y, x, d].
+//
+// Why a kernel: XLA:CPU ran this at ~15 GFLOP/s, and msjax's XLA form
+// (msjax/models/conv.py: all taps as one product of stacked copies) at
+// ~50-70, against ~90 for PyTorch's. Here, for a row i of taps, the kw
+// taps' C channels of one padded input pixel are kw * C contiguous floats,
+// and the next output pixel's are C floats further on: so for an output row
+// y the whole [kw * C, D] block of row i of dK is one product
+// x_pad[y + i] (read with a step of C) times dy[y], on the register tile of
+// msjax/kernels/simd.h: 6 of the kw * C values by 16 of the D channels,
+// summed over the Wo pixels of the row. A work item is a block of output
+// rows of one image: its padded input rows are copied once into the
+// worker's scratch, and each worker sums into dK of its own, which are
+// added up at the end.
+
+#include <algorithm>
+#include <cstdint>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <vector>
+
+#include "msjax/kernels/parallel_for.h"
+#include "msjax/kernels/simd.h"
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+using msjax::kTileCols;
+using msjax::kTileRows;
+using msjax::Tile;
+
+constexpr int64_t kRowsPerItem = 8;  // output rows per work item
+
+struct Problem {
+  const float *x, *dy;
+  int64_t batch, height, width, channels;        // x
+  int64_t out_height, out_width, out_channels;   // dy
+  int64_t kh, kw, top, left;
+  int64_t padded_width() const { return out_width + kw - 1; }
+  int64_t taps_floats() const { return kh * kw * channels * out_channels; }  // one image's dK
+};
+
+// One worker's padded input rows and its own dK for every image.
+struct Scratch {
+  std::vector<float> rows;  // [kRowsPerItem + kh - 1, padded_width, C]
+  std::vector<float> d_kernel;  // [batch, kh, kw * C, D]
+  explicit Scratch(const Problem& p)
+      : rows((kRowsPerItem + p.kh - 1) * p.padded_width() * p.channels),
+        d_kernel(p.batch * p.taps_floats(), 0.0f) {}
+};
+
+void RowBlock(const Problem& p, int64_t item, Scratch& s) {
+  const int64_t blocks = (p.out_height + kRowsPerItem - 1) / kRowsPerItem;
+  const int64_t b = item / blocks, first = (item % blocks) * kRowsPerItem;
+  const int64_t rows = std::min(kRowsPerItem, p.out_height - first);
+  const int64_t row_floats = p.padded_width() * p.channels;
+  // Padded input rows first - top .. first + rows + kh - 1 - top: zeros
+  // outside the image and in the left and right padding.
+  for (int64_t r = 0; r < rows + p.kh - 1; ++r) {
+    float* dst = s.rows.data() + r * row_floats;
+    const int64_t y = first + r - p.top;
+    std::fill_n(dst, row_floats, 0.0f);
+    if (y < 0 || y >= p.height) continue;
+    const int64_t x0 = std::max<int64_t>(0, -p.left), x1 = std::min(p.width, p.padded_width() - p.left);
+    if (x1 > x0) {
+      std::copy_n(p.x + ((b * p.height + y) * p.width + x0) * p.channels, (x1 - x0) * p.channels,
+                  dst + (x0 + p.left) * p.channels);
+    }
+  }
+  const int64_t block = p.kw * p.channels;  // dK's rows for one row of taps
+  float* d_kernel = s.d_kernel.data() + b * p.taps_floats();
+  for (int64_t r = 0; r < rows; ++r) {
+    const float* dy_row = p.dy + (b * p.out_height + first + r) * p.out_width * p.out_channels;
+    for (int64_t i = 0; i < p.kh; ++i) {
+      float* taps = d_kernel + i * block * p.out_channels;
+      const float* x = s.rows.data() + (r + i) * row_floats;
+      for (int64_t j = 0; j < block; j += kTileRows) {
+        for (int64_t d = 0; d < p.out_channels; d += kTileCols) {
+          Tile(x + j, 1, p.channels, dy_row + d, p.out_channels, p.out_width, taps + j * p.out_channels + d,
+               p.out_channels, /*accumulate=*/true);
+        }
+      }
+    }
+  }
+}
+
+ffi::Error ConvKernelGradient(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy,
+                              int64_t kh, int64_t kw, int64_t top, int64_t left,
+                              ffi::ResultBuffer<ffi::F32> d_kernel) {
+  const auto xd = x.dimensions(), dyd = dy.dimensions();
+  const size_t rank = xd.size();
+  constexpr const char* kName = "msjax_conv_kernel_gradient: ";
+  if (rank < 3 || dyd.size() != rank) {
+    return ffi::Error::InvalidArgument(std::string(kName) + "x and dy must be [..., H, W, C] of the same rank");
+  }
+  Problem p;
+  p.x = x.typed_data();
+  p.dy = dy.typed_data();
+  p.batch = 1;  // every leading axis (a vmap's too) counts as batch
+  for (size_t a = 0; a + 3 < rank; ++a) {
+    if (xd[a] != dyd[a]) return ffi::Error::InvalidArgument(std::string(kName) + "x and dy differ in a leading axis");
+    p.batch *= xd[a];
+  }
+  p.height = xd[rank - 3], p.width = xd[rank - 2], p.channels = xd[rank - 1];
+  p.out_height = dyd[rank - 3], p.out_width = dyd[rank - 2], p.out_channels = dyd[rank - 1];
+  p.kh = kh, p.kw = kw, p.top = top, p.left = left;
+  if ((kw * p.channels) % kTileRows != 0 || p.out_channels % kTileCols != 0) {
+    return ffi::Error::InvalidArgument(std::string(kName) + "kw * C_in must be a multiple of 6 and C_out of 16");
+  }
+  if (kh <= 0 || kw <= 0 || top < 0 || left < 0 || p.out_height + kh - 1 < p.height + top ||
+      p.out_width + kw - 1 < p.width + left) {
+    return ffi::Error::InvalidArgument(std::string(kName) + "dy's shape does not match x, the kernel and the padding");
+  }
+  float* out = d_kernel->typed_data();
+  std::fill_n(out, p.batch * p.taps_floats(), 0.0f);
+  if (p.batch == 0 || p.out_height == 0 || p.out_width == 0) return ffi::Error::Success();
+
+  std::mutex mutex;
+  std::vector<std::shared_ptr<Scratch>> workers;  // each worker's dK, summed below
+  const int64_t blocks = (p.out_height + kRowsPerItem - 1) / kRowsPerItem;
+  msjax::ParallelFor(pool, p.batch * blocks, [&] {
+    auto scratch = std::make_shared<Scratch>(p);
+    {
+      std::lock_guard<std::mutex> lock(mutex);
+      workers.push_back(scratch);
+    }
+    return [&p, scratch](int64_t item) { RowBlock(p, item, *scratch); };
+  });
+  // dK's layout [kh, kw * C, D] is [kh, kw, C, D].
+  for (const auto& worker : workers) {
+    for (int64_t k = 0; k < p.batch * p.taps_floats(); ++k) out[k] += worker->d_kernel[k];
+  }
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MsjaxConvKernelGradient, ConvKernelGradient,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int64_t>("kh")
+                                  .Attr<int64_t>("kw")
+                                  .Attr<int64_t>("top")
+                                  .Attr<int64_t>("left")
+                                  .Ret<ffi::Buffer<ffi::F32>>());
