@@ -64,6 +64,8 @@ CASES = [
     ((2, 5, 6, 4), (Stage((10, 12), False), Stage((29, 31), True)), (4, 3, 5), 2),
     ((1, 7, 4, 3), (Stage((13, 9), True),), (3, 4), 1),
     ((2, 3, 3, 2), (Stage((6, 6), False), Stage((11, 14), True)), (2, 2, 3), 1),
+    # Channels that msjax's CPU conv kernel gradient tiles (kw * C_in % 6, C_out % 16), as the heads'.
+    ((1, 4, 5, 16), (Stage((8, 10), False), Stage((13, 15), True)), (16, 16, 16), 1),
 ]
 # Bytes per band: one row per band, a few bands of uneven split, and the whole map in one band.
 BAND_BYTES = (1, 700, 1 << 30)
