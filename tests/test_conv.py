@@ -12,8 +12,11 @@ from msjax.models import conv
 
 
 def numpy_kernel_gradient(x, dy, kh, kw, padding):
-  """dK[i, j] = sum over b, h, w of x_pad[b, h + i, w + j, :]^T dy[b, h, w, :]."""
-  xp = np.pad(x, ((0, 0), *padding, (0, 0))).astype(np.float64)
+  """dK[i, j] = sum over b, h, w of x_pad[b, h + i, w + j, :]^T dy[b, h, w, :]
+  (b: every leading axis)."""
+  x = np.asarray(x, np.float64).reshape(-1, *x.shape[-3:])
+  dy = np.asarray(dy, np.float64).reshape(-1, *dy.shape[-3:])
+  xp = np.pad(x, ((0, 0), *padding, (0, 0)))
   ho, wo = dy.shape[1:3]
   out = np.zeros((kh, kw, x.shape[-1], dy.shape[-1]))
   for i in range(kh):

@@ -19,6 +19,7 @@ from msjax.kernels import conv as cpu_conv
 from msjax.kernels import library
 from msjax.models import conv
 from msjax.models.attention import token_attention
+from test_conv import numpy_kernel_gradient
 
 # Skipped only where the CPU (or MSJAX_CPU_KERNELS=0) rules the kernels out;
 # where they should build, a failed build fails these tests.
@@ -273,19 +274,6 @@ def test_the_library_is_built_once_per_source(tmp_path):
   assert second == first and os.stat(second).st_mtime_ns == stamp
   assert first.startswith(str(tmp_path))
 
-
-
-def numpy_kernel_gradient(x, dy, kh, kw, padding):
-  """dK[i, j] = sum over the leading axes, h and w of x_pad[..., h + i, w + j, :]^T dy[..., h, w, :]."""
-  x = np.asarray(x, np.float64).reshape(-1, *x.shape[-3:])
-  dy = np.asarray(dy, np.float64).reshape(-1, *dy.shape[-3:])
-  xp = np.pad(x, ((0, 0), *padding, (0, 0)))
-  ho, wo = dy.shape[1:3]
-  out = np.zeros((kh, kw, x.shape[-1], dy.shape[-1]))
-  for i in range(kh):
-    for j in range(kw):
-      out[i, j] = np.einsum("bhwc,bhwd->cd", xp[:, i:i + ho, j:j + wo], dy)
-  return out
 
 
 @needs_kernels

@@ -26,6 +26,7 @@
 #include <vector>
 
 #include "msjax/kernels/parallel_for.h"
+#include "msjax/kernels/qkv_shape.h"
 #include "msjax/kernels/simd.h"
 #include "xla/ffi/api/ffi.h"
 
@@ -42,11 +43,10 @@ constexpr int64_t kKeyBlock = 48;     // keys per block: 3 panels of 16 (the log
 constexpr int64_t kQueryChunk = 96;   // queries per chunk: its weights and dS, 2 x 18 KB
 constexpr int64_t kItemsPerThread = 2;  // key groups are split until there are this many items per thread
 
-struct Problem {
+struct Problem : msjax::QkvShape {  // batch, tokens, heads, dim
   const float *qkv, *out, *log_sum_exp, *d_out;
   float* d_qkv;
-  float* d_q_groups;  // [batch * heads, groups, tokens, dim] where groups > 1
-  int64_t batch, tokens, heads, dim;
+  float* d_q_groups = nullptr;  // [batch * heads, groups, tokens, dim] where groups > 1
   int64_t padded;  // tokens rounded up to a tile's 6 rows
   int64_t blocks;  // key blocks per head
   int64_t groups;  // work items per head
@@ -213,25 +213,16 @@ void SumQueryGroups(const Problem& p, int64_t bh) {
 ffi::Error TokenAttentionBackward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> qkv, ffi::Buffer<ffi::F32> out,
                                   ffi::Buffer<ffi::F32> log_sum_exp, ffi::Buffer<ffi::F32> d_out, int64_t heads,
                                   ffi::ResultBuffer<ffi::F32> d_qkv) {
-  const auto dims = qkv.dimensions();
-  const size_t rank = dims.size();
-  if (rank < 3 || heads <= 0 || dims[rank - 1] % (3 * heads) != 0) {
-    return ffi::Error::InvalidArgument("msjax_token_attention_backward: qkv must be [..., B, N, 3 * heads * head_dim]");
-  }
   Problem p;
+  if (ffi::Error error = msjax::ReadQkvShape(qkv.dimensions(), heads, "msjax_token_attention_backward", p);
+      error.failure()) {
+    return error;
+  }
   p.qkv = qkv.typed_data();
   p.out = out.typed_data();
   p.log_sum_exp = log_sum_exp.typed_data();
   p.d_out = d_out.typed_data();
   p.d_qkv = d_qkv->typed_data();
-  p.batch = 1;  // every leading axis (a vmap's too) counts as batch
-  for (size_t i = 0; i + 2 < rank; ++i) p.batch *= dims[i];
-  p.tokens = dims[rank - 2];
-  p.heads = heads;
-  p.dim = dims[rank - 1] / (3 * heads);
-  if (p.dim % kTileCols != 0) {
-    return ffi::Error::InvalidArgument("msjax_token_attention_backward: head_dim must be a multiple of 16");
-  }
   const int64_t merged = p.batch * p.tokens * p.width();
   if (out.element_count() != merged || d_out.element_count() != merged ||
       log_sum_exp.element_count() != p.batch * heads * p.tokens) {

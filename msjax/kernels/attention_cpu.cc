@@ -23,6 +23,7 @@
 #include <vector>
 
 #include "msjax/kernels/parallel_for.h"
+#include "msjax/kernels/qkv_shape.h"
 #include "msjax/kernels/simd.h"
 #include "xla/ffi/api/ffi.h"
 
@@ -38,11 +39,10 @@ using msjax::Tile;
 constexpr int64_t kBlockRows = 24;  // queries per block: 4 tiles share each k panel
 constexpr int64_t kKeyChunk = 128;  // keys per pass of the weights x v product: v's rows in L1
 
-struct Problem {
+struct Problem : msjax::QkvShape {  // batch, tokens, heads, dim
   const float* qkv;
   float* out;
   float* log_sum_exp;
-  int64_t batch, tokens, heads, dim;
   int64_t panels;     // ceil(tokens / 16)
   float* packed_k;    // [batch * heads, panels, dim, 16], keys past `tokens` zero
   float* packed_v;    // [batch * heads, dim / 16, panels * 16, 16]: 16 channels of each key in a row
@@ -153,23 +153,14 @@ void QueryBlock(const Problem& p, int64_t item, Scratch& scratch) {
 
 ffi::Error TokenAttentionForward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> qkv, int64_t heads,
                                  ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> log_sum_exp) {
-  const auto dims = qkv.dimensions();
-  const size_t rank = dims.size();
-  if (rank < 3 || heads <= 0 || dims[rank - 1] % (3 * heads) != 0) {
-    return ffi::Error::InvalidArgument("msjax_token_attention_forward: qkv must be [..., B, N, 3 * heads * head_dim]");
-  }
   Problem p;
+  if (ffi::Error error = msjax::ReadQkvShape(qkv.dimensions(), heads, "msjax_token_attention_forward", p);
+      error.failure()) {
+    return error;
+  }
   p.qkv = qkv.typed_data();
   p.out = out->typed_data();
   p.log_sum_exp = log_sum_exp->typed_data();
-  p.batch = 1;  // every leading axis (a vmap's too) counts as batch
-  for (size_t i = 0; i + 2 < rank; ++i) p.batch *= dims[i];
-  p.tokens = dims[rank - 2];
-  p.heads = heads;
-  p.dim = dims[rank - 1] / (3 * heads);
-  if (p.dim % kTileCols != 0) {
-    return ffi::Error::InvalidArgument("msjax_token_attention_forward: head_dim must be a multiple of 16");
-  }
   if (p.tokens == 0 || p.batch == 0) return ffi::Error::Success();
   p.panels = (p.tokens + kTileCols - 1) / kTileCols;
   // Left uninitialized (PackKeysAndValues writes every float, the padding's

@@ -27,7 +27,7 @@ import warnings
 import jax
 
 SOURCES = ("attention_cpu.cc", "attention_backward_cpu.cc", "conv_kernel_gradient_cpu.cc")
-HEADERS = ("parallel_for.h", "simd.h")
+HEADERS = ("parallel_for.h", "qkv_shape.h", "simd.h")
 TARGETS = {"msjax_token_attention_forward": "MsjaxTokenAttentionForward",
            "msjax_token_attention_backward": "MsjaxTokenAttentionBackward",
            "msjax_conv_kernel_gradient": "MsjaxConvKernelGradient"}
