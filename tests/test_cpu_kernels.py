@@ -352,3 +352,20 @@ def test_a_batch_sharded_conv_gradient_runs_the_kernel_on_each_devices_part():
   count, gathered, reduced, diff = done.stdout.split()
   assert (count, gathered, reduced) == ("1", "False", "True"), done.stdout
   assert float(diff) < 1e-3
+
+
+@needs_kernels
+def test_kernel_gradients_are_bit_exact_from_call_to_call():
+  """Whichever thread runs which part, the same sums in the same order: a
+  resumed training run must match a straight one (tests/test_resume.py)."""
+  rng = np.random.default_rng(5)
+  x = rng.normal(size=(2, 64, 40, 32)).astype(np.float32)
+  dy = rng.normal(size=(2, 64, 40, 16)).astype(np.float32)
+  conv_gradient = jax.jit(lambda x, dy: cpu_conv.kernel_gradient(x, dy, (3, 3, 32, 16), ((1, 1), (1, 1))))
+  qkv = rng.normal(size=(1, 300, 3 * 16)).astype(np.float32)  # one head: its keys split into groups
+  d_out = rng.normal(size=(1, 300, 16)).astype(np.float32)
+  out, log_sum_exp = cpu_attention.token_attention_forward(qkv, 1)
+  attention_gradient = jax.jit(lambda *a: cpu_attention.token_attention_backward(*a, 1))
+  for gradient, args in ((conv_gradient, (x, dy)), (attention_gradient, (qkv, out, log_sum_exp, d_out))):
+    first = np.asarray(gradient(*args)).tobytes()
+    assert all(np.asarray(gradient(*args)).tobytes() == first for _ in range(8))

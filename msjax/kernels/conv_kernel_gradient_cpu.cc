@@ -17,13 +17,12 @@
 // msjax/kernels/simd.h: 6 of the kw * C values by 16 of the D channels,
 // summed over the Wo pixels of the row. A work item is a block of output
 // rows of one image: its padded input rows are copied once into the
-// worker's scratch, and each worker sums into dK of its own, which are
-// added up at the end.
+// worker's scratch, and it sums into a dK of its own; these are added up at
+// the end, in item order.
 
 #include <algorithm>
 #include <cstdint>
 #include <memory>
-#include <mutex>
 #include <string>
 #include <vector>
 
@@ -50,16 +49,14 @@ struct Problem {
   int64_t taps_floats() const { return kh * kw * channels * out_channels; }  // one image's dK
 };
 
-// One worker's padded input rows and its own dK for every image.
+// One worker's padded input rows.
 struct Scratch {
   std::vector<float> rows;  // [kRowsPerItem + kh - 1, padded_width, C]
-  std::vector<float> d_kernel;  // [batch, kh, kw * C, D]
-  explicit Scratch(const Problem& p)
-      : rows((kRowsPerItem + p.kh - 1) * p.padded_width() * p.channels),
-        d_kernel(p.batch * p.taps_floats(), 0.0f) {}
+  explicit Scratch(const Problem& p) : rows((kRowsPerItem + p.kh - 1) * p.padded_width() * p.channels) {}
 };
 
-void RowBlock(const Problem& p, int64_t item, Scratch& s) {
+// Item's rows' part of its image's dK, into its own `d_kernel` [kh, kw * C, D].
+void RowBlock(const Problem& p, int64_t item, Scratch& s, float* d_kernel) {
   const int64_t blocks = (p.out_height + kRowsPerItem - 1) / kRowsPerItem;
   const int64_t b = item / blocks, first = (item % blocks) * kRowsPerItem;
   const int64_t rows = std::min(kRowsPerItem, p.out_height - first);
@@ -78,7 +75,7 @@ void RowBlock(const Problem& p, int64_t item, Scratch& s) {
     }
   }
   const int64_t block = p.kw * p.channels;  // dK's rows for one row of taps
-  float* d_kernel = s.d_kernel.data() + b * p.taps_floats();
+  std::fill_n(d_kernel, p.taps_floats(), 0.0f);
   for (int64_t r = 0; r < rows; ++r) {
     const float* dy_row = p.dy + (b * p.out_height + first + r) * p.out_width * p.out_channels;
     for (int64_t i = 0; i < p.kh; ++i) {
@@ -125,20 +122,24 @@ ffi::Error ConvKernelGradient(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi
   std::fill_n(out, p.batch * p.taps_floats(), 0.0f);
   if (p.batch == 0 || p.out_height == 0 || p.out_width == 0) return ffi::Error::Success();
 
-  std::mutex mutex;
-  std::vector<std::shared_ptr<Scratch>> workers;  // each worker's dK, summed below
+  // Each item sums into a dK of its own, and these are added in item order:
+  // the same sums in the same order whichever thread ran an item, so the
+  // gradient is bit-exact from run to run (tests/test_resume.py). Sums per
+  // worker differed in the last bit between two runs.
   const int64_t blocks = (p.out_height + kRowsPerItem - 1) / kRowsPerItem;
+  std::unique_ptr<float[]> parts(new float[p.batch * blocks * p.taps_floats()]);
   msjax::ParallelFor(pool, p.batch * blocks, [&] {
-    auto scratch = std::make_shared<Scratch>(p);
-    {
-      std::lock_guard<std::mutex> lock(mutex);
-      workers.push_back(scratch);
-    }
-    return [&p, scratch](int64_t item) { RowBlock(p, item, *scratch); };
+    return [&p, &parts, scratch = std::make_shared<Scratch>(p)](int64_t item) {
+      RowBlock(p, item, *scratch, parts.get() + item * p.taps_floats());
+    };
   });
   // dK's layout [kh, kw * C, D] is [kh, kw, C, D].
-  for (const auto& worker : workers) {
-    for (int64_t k = 0; k < p.batch * p.taps_floats(); ++k) out[k] += worker->d_kernel[k];
+  for (int64_t b = 0; b < p.batch; ++b) {
+    float* image = out + b * p.taps_floats();
+    for (int64_t block = 0; block < blocks; ++block) {
+      const float* part = parts.get() + (b * blocks + block) * p.taps_floats();
+      for (int64_t k = 0; k < p.taps_floats(); ++k) image[k] += part[k];
+    }
   }
   return ffi::Error::Success();
 }
