@@ -22,6 +22,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+
 from msjax.kernels import library
 from msjax.kernels.batched import batched
 
@@ -42,8 +43,8 @@ def supported(qkv, heads: int) -> bool:
 def token_attention_forward(qkv, heads: int):
   """qkv `[..., N, 3 * heads * head_dim]` -> (out `[..., N, heads * head_dim]`,
   log-sum-exp `[..., heads, N, 1]`)."""
-  _check_available()
-  return _vmappable(_FORWARD, int(heads))(qkv)
+  library.require()
+  return _vmappable(_forward_ffi, int(heads))(qkv)
 
 
 def token_attention_backward(qkv, out, log_sum_exp, d_out, heads: int):
@@ -51,33 +52,27 @@ def token_attention_backward(qkv, out, log_sum_exp, d_out, heads: int):
   and out's gradient `[..., N, heads * head_dim]` -> qkv's gradient
   `[..., N, 3 * heads * head_dim]`. The weights are recomputed from q, k and
   the log-sum-exp, which may be XLA's as well as the kernel's."""
-  _check_available()
-  return _vmappable(_BACKWARD, int(heads))(qkv, out, log_sum_exp, d_out)
+  library.require()
+  return _vmappable(_backward_ffi, int(heads))(qkv, out, log_sum_exp, d_out)
 
 
-def _check_available():
-  if not library.available():
-    raise RuntimeError("msjax's CPU kernels are not available (see the warning above); check supported() first")
-
-
-_FORWARD, _BACKWARD = "forward", "backward"
-_SHARDING_RULES = {_FORWARD: "... n c -> ... n d, ... h n o",
-                   _BACKWARD: "... n c, ... n d, ... h n o, ... n d -> ... n c"}
-
-
-def _ffi(kind, heads: int, *args):
-  qkv = args[0]
+def _forward_ffi(heads: int, qkv):
   *lead, n, three_width = qkv.shape
-  if kind == _FORWARD:
-    results = ((*lead, n, three_width // 3), (*lead, heads, n, 1))
-  else:
-    results = (qkv.shape,)
-  call = jax.ffi.ffi_call(f"msjax_token_attention_{kind}",
-                          tuple(jax.ShapeDtypeStruct(shape, jnp.float32) for shape in results))
-  out = call(*args, heads=np.int64(heads))
-  return out if kind == _FORWARD else out[0]
+  call = jax.ffi.ffi_call("msjax_token_attention_forward",
+                          (jax.ShapeDtypeStruct((*lead, n, three_width // 3), jnp.float32),
+                           jax.ShapeDtypeStruct((*lead, heads, n, 1), jnp.float32)))
+  return call(qkv, heads=np.int64(heads))
+
+
+def _backward_ffi(heads: int, qkv, out, log_sum_exp, d_out):
+  call = jax.ffi.ffi_call("msjax_token_attention_backward", jax.ShapeDtypeStruct(qkv.shape, jnp.float32))
+  return call(qkv, out, log_sum_exp, d_out, heads=np.int64(heads))
+
+
+_SHARDING_RULES = {_forward_ffi: "... n c -> ... n d, ... h n o",
+                   _backward_ffi: "... n c, ... n d, ... h n o, ... n d -> ... n c"}
 
 
 @functools.cache
-def _vmappable(kind, heads: int):
-  return batched(functools.partial(_ffi, kind, heads), _SHARDING_RULES[kind], core_rank=2)
+def _vmappable(ffi, heads: int):
+  return batched(functools.partial(ffi, heads), _SHARDING_RULES[ffi], core_rank=2)

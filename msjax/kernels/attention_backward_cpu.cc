@@ -84,10 +84,11 @@ struct Scratch {
 void PackQueries(const Problem& p, int64_t bh, Scratch& s) {
   const int64_t b = bh / p.heads, h = bh % p.heads;
   const float to_exp2 = static_cast<float>(M_LOG2E);
-  std::fill(s.q.begin(), s.q.end(), 0.0f);
-  std::fill(s.d_out.begin(), s.d_out.end(), 0.0f);
-  std::fill(s.lse.begin(), s.lse.end(), 0.0f);
-  std::fill(s.row.begin(), s.row.end(), 0.0f);
+  // Only the padded rows (fewer than a tile's 6) are zeroed: the loop below writes the rest.
+  std::fill(s.q.begin() + p.tokens * p.dim, s.q.end(), 0.0f);
+  std::fill(s.d_out.begin() + p.tokens * p.dim, s.d_out.end(), 0.0f);
+  std::fill(s.lse.begin() + p.tokens, s.lse.end(), 0.0f);
+  std::fill(s.row.begin() + p.tokens, s.row.end(), 0.0f);
   for (int64_t n = 0; n < p.tokens; ++n) {
     const float* q = p.qkv + p.qkv_offset(0, b, n, h);
     const float* out = p.out + p.merged_offset(b, n, h);

@@ -37,8 +37,7 @@ def supported(x, dy, kernel_shape: Sequence[int], padding) -> bool:
 def kernel_gradient(x, dy, kernel_shape: Sequence[int], padding):
   """dK `[kh, kw, C_in, C_out]` float32 of a stride-1 conv with explicit
   padding ((top, bottom), (left, right))."""
-  if not library.available():
-    raise RuntimeError("msjax's CPU kernels are not available (see the warning above); check supported() first")
+  library.require()
   kh, kw, c_in, c_out = (int(n) for n in kernel_shape)
   (top, bottom), (left, right) = padding
   per_image = _vmappable(kh, kw, c_in, c_out, int(top), int(left))(x, dy)

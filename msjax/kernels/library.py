@@ -112,3 +112,10 @@ def available() -> bool:
                   stacklevel=2)
     return False
   return True
+
+
+def require() -> None:
+  """Raises RuntimeError where the kernels are not available: for callers
+  that should have checked a kernel's `supported()` first."""
+  if not available():
+    raise RuntimeError("msjax's CPU kernels are not available (see the warning above); check supported() first")

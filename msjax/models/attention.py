@@ -27,10 +27,11 @@ The recomputation is tied to the incoming gradient (`recompute.after`): left
 free, XLA:CPU ran every layer's `q k^T` during the forward and kept all 12
 (1.08 GB in the ViT-S train step at batch 2). `token_attention` is the form
 the ViT blocks call, on the fused qkv projection and in its layout. Its
-forward on x86-64 CPUs with AVX2 and FMA is msjax's own kernel (msjax/kernels/attention_cpu.cc,
-an XLA FFI custom call: one ViT-S layer at 518x518 0.6x the time of XLA's
-per-head form and 0.88x PyTorch's flash attention); its backward is the one
-here, from the kernel's log-sum-exp.
+forward and backward on x86-64 CPUs with AVX2 and FMA are msjax's own
+kernels (msjax/kernels/attention_cpu.cc and attention_backward_cpu.cc, XLA
+FFI custom calls: one ViT-S layer's forward and backward at 518x518, batch 2,
+0.6-0.8x the time of XLA's per-head form here and ~0.8x PyTorch's flash
+attention); the forms here run elsewhere.
 """
 
 from __future__ import annotations
