@@ -13,7 +13,7 @@ from typing import Any, Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
-from msjax.models import conv, layers, output_layers
+from msjax.models import anchor_term, conv, layers, output_layers
 from msjax.models.vit import PATCH
 
 HIDDEN_FEATURES = 32  # DAv2's head_features_2: width of the last hidden layer
@@ -29,6 +29,14 @@ def conv3x3(features, name, dtype, use_bias=True, strides=1):
 
 def conv1x1(features, name, dtype):
   return conv.Conv(features, (1, 1), dtype=dtype, name=name)
+
+
+# How each layer{n}_rn map repeats where the tokens are all the same
+# (msjax/models/anchor_term.py): with the resize factor (4, 2, 1) as the
+# period, except in the row at each end that reads layer_rn's padding; the
+# 2x-down map has 2 such rows, from its own padding and then layer_rn's.
+REPETITIONS = (anchor_term.Repetition(period=4, border=1), anchor_term.Repetition(period=2, border=1),
+               anchor_term.Repetition(period=1, border=1), anchor_term.Repetition(period=1, border=2))
 
 
 def resize_layer(i: int, channels: int, dtype):
@@ -81,33 +89,47 @@ class FeatureFusionBlock(nn.Module):
 
 
 class Scratch(nn.Module):
-  """DAv2's `scratch`: the fusion path and the output convolutions.
+  """DAv2's `scratch`: `layer{n}_rn`, the fusion path and the output convolutions.
 
-  `__call__(feats, out_size, extra_outputs=())` -> `[B, H, W, 1 + len(extra_outputs)]`:
-  the depth logit, then one logit per extra 1x1 conv (kernel `[1, 1, hidden_features, 1]`,
-  bias `[1]`) on the last hidden feature (a near head's mask).
+  `layers_rn(pyramid)`: the four resized maps -> the four `[B, h_i, w_i, features]`
+  the fusion path adds. `__call__(maps, out_size, extra_outputs=())` -> `[B, H, W,
+  1 + len(extra_outputs)]`: the depth logit, then one logit per extra 1x1 conv
+  (kernel `[1, 1, hidden_features, 1]`, bias `[1]`) on the last hidden feature
+  (a near head's mask).
   """
   features: int
   dtype: Any = jnp.float32
   hidden_features: int = HIDDEN_FEATURES
 
-  @nn.compact
-  def __call__(self, feats, out_size, extra_outputs=()):
+  def setup(self):
+    # Two methods (DPTHead adds the anchor's term between them), so submodules
+    # are named by their attributes, as in the DAv2 checkpoints.
+    f, dtype = self.features, self.dtype
+    self.layer1_rn, self.layer2_rn, self.layer3_rn, self.layer4_rn = (
+        conv3x3(f, None, dtype, use_bias=False) for _ in range(4))
+    self.refinenet1, self.refinenet2, self.refinenet3, self.refinenet4 = (
+        FeatureFusionBlock(dtype) for _ in range(4))
+    self.output_conv1 = conv.ConvWeights(f // 2, (3, 3))
+    self.output_conv2_0 = conv.ConvWeights(self.hidden_features, (3, 3))
+    self.output_conv2_2 = conv.ConvWeights(1, (1, 1))
+
+  def layers_rn(self, pyramid):
+    return [layer(x) for layer, x in
+            zip((self.layer1_rn, self.layer2_rn, self.layer3_rn, self.layer4_rn), pyramid)]
+
+  def __call__(self, maps, out_size, extra_outputs=()):
     f = self.features
-    l1, l2, l3, l4 = (conv3x3(f, f"layer{i + 1}_rn", self.dtype, use_bias=False)(x)
-                      for i, x in enumerate(feats))
-    fusion = lambda n: FeatureFusionBlock(self.dtype, name=f"refinenet{n}")
-    path = fusion(4)(l4, size=l3.shape[1:3])
-    path = fusion(3)(path, l3, size=l2.shape[1:3])
-    path = fusion(2)(path, l2, size=l1.shape[1:3])
-    path = fusion(1)(path, l1, upsample=False)
+    l1, l2, l3, l4 = maps
+    path = self.refinenet4(l4, size=l3.shape[1:3])
+    path = self.refinenet3(path, l3, size=l2.shape[1:3])
+    path = self.refinenet2(path, l2, size=l1.shape[1:3])
+    path = self.refinenet1(path, l1, upsample=False)
     # refinenet1's 2x upsample, output_conv1 (3x3), the upsample to out_size
     # and output_conv2 (3x3, ReLU, 1x1): a band of rows at a time (msjax/models/output_layers.py).
     stages = (output_layers.Stage((2 * path.shape[1], 2 * path.shape[2]), relu=False),
               output_layers.Stage(out_size, relu=True))
-    convs = [conv.ConvWeights(f // 2, (3, 3), name="output_conv1")(f),
-             conv.ConvWeights(self.hidden_features, (3, 3), name="output_conv2_0")(f // 2)]
-    heads = (conv.ConvWeights(1, (1, 1), name="output_conv2_2")(self.hidden_features), *extra_outputs)
+    convs = [self.output_conv1(f), self.output_conv2_0(f // 2)]
+    heads = (self.output_conv2_2(self.hidden_features), *extra_outputs)
     out_kernel = jnp.concatenate([kernel[0, 0] for kernel, _ in heads], axis=1)  # [hidden, n]
     out_bias = jnp.concatenate([bias for _, bias in heads])
     path, *weights = nn.dtypes.promote_dtype(path, *convs[0], *convs[1], out_kernel, out_bias,
@@ -118,9 +140,14 @@ class Scratch(nn.Module):
 class DPTHead(nn.Module):
   """Four encoder features -> depth logit (and mask logit) at 14x the grid.
 
-  `__call__(feats, anchor_embedding=None)`: `feats` four `[B, h, w, D]`,
-  `anchor_embedding` `[B, E]` or None (an unconditioned DAv2 head). Returns
-  dict(depth=[B, 14h, 14w] logit, and mask=[B, 14h, 14w] logit if `with_mask`).
+  `__call__(feats, anchor_embedding=None, anchor_term_after_prefix=False)`:
+  `feats` four `[B, h, w, D]`, `anchor_embedding` `[B, E]` or None (an
+  unconditioned DAv2 head). Returns dict(depth=[B, 14h, 14w] logit, and
+  mask=[B, 14h, 14w] logit if `with_mask`).
+  `anchor_term_after_prefix`: add the anchor's term to the maps after the
+  layers before the first ReLU instead of to the tokens, the same values up
+  to rounding (msjax/models/anchor_term.py), for a caller that vmaps the head
+  over anchors: the image's part is then computed once for them all.
   Activations are left to the model: DAv2 relative uses ReLU, metric sigmoid.
   """
   features: int
@@ -130,21 +157,31 @@ class DPTHead(nn.Module):
   hidden_features: int = HIDDEN_FEATURES  # DAv2's 32; fewer make a small model's full-resolution tail cheaper
 
   @nn.compact
-  def __call__(self, feats, anchor_embedding=None):
+  def __call__(self, feats, anchor_embedding=None, anchor_term_after_prefix=False):
     _, h, w, d = feats[0].shape
     c = self.out_channels
-    pyramid = []
-    for i, x in enumerate(feats):
-      if anchor_embedding is not None:
-        # Zero-initialized: a head loaded from DAv2 starts unconditioned.
-        shift = nn.Dense(d, kernel_init=nn.initializers.zeros, dtype=self.dtype,
-                         name=f"anchor_proj_{i}")(anchor_embedding)
-        x = x + shift[:, None, None, :]
-      x = conv1x1(c[i], f"projects_{i}", self.dtype)(x)
-      pyramid.append(resize_layer(i, c[i], self.dtype)(x))
+    projects = [conv1x1(c[i], f"projects_{i}", self.dtype) for i in range(4)]
+    resizes = [resize_layer(i, c[i], self.dtype) for i in range(4)]
+    scratch = Scratch(self.features, self.dtype, self.hidden_features, name="scratch")
+
+    def prefix(tokens):  # DAv2's layers before the first ReLU (msjax/models/anchor_term.py)
+      return scratch.layers_rn([r(p(x)) for p, r, x in zip(projects, resizes, tokens)])
+
+    if anchor_embedding is None:
+      maps = prefix(feats)
+    else:
+      # Zero-initialized: a head loaded from DAv2 starts unconditioned.
+      shifts = [nn.Dense(d, kernel_init=nn.initializers.zeros, dtype=self.dtype,
+                         name=f"anchor_proj_{i}")(anchor_embedding) for i in range(4)]
+      if anchor_term_after_prefix:  # the same maps, the image's part free of the anchor
+        maps = prefix(feats)
+        terms = anchor_term.anchor_terms(prefix, shifts, (h, w), [m.shape[1:3] for m in maps],
+                                         REPETITIONS)
+        maps = [m + t.astype(m.dtype) for m, t in zip(maps, terms)]
+      else:
+        maps = prefix([x + s[:, None, None, :] for x, s in zip(feats, shifts)])
     mask = [conv.ConvWeights(1, (1, 1), name="mask_conv")(self.hidden_features)] if self.with_mask else []
-    logits = Scratch(self.features, self.dtype, self.hidden_features, name="scratch")(
-        pyramid, (h * PATCH, w * PATCH), mask)
+    logits = scratch(maps, (h * PATCH, w * PATCH), mask)
     out = {"depth": logits[..., 0]}
     if self.with_mask:
       out["mask"] = logits[..., 1]

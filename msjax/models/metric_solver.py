@@ -54,38 +54,46 @@ class MetricSolver(nn.Module):
   def _embedding(self, anchor_idx):
     return self.anchor_embedding(anchor_idx).astype(self.dtype)  # [B, E]
 
-  def near_outputs(self, feats, anchor_idx):
+  # `every_anchor`: the call runs under `_every_anchor`'s vmap, where each
+  # head computes its image's part once for all anchors (DPTHead's
+  # `anchor_term_after_prefix`); one anchor is cheaper the other way.
+
+  def near_outputs(self, feats, anchor_idx, every_anchor=False):
     """The near head for one anchor index per example `[B]`: near, mask_logit `[B, H, W]`."""
-    near = self.near_head(feats, self._embedding(anchor_idx))
+    near = self.near_head(feats, self._embedding(anchor_idx), anchor_term_after_prefix=every_anchor)
     return {"near": nn.sigmoid(near["depth"].astype(jnp.float32)),
             "mask_logit": near["mask"].astype(jnp.float32)}
 
-  def far_output(self, feats, anchor_idx):
+  def far_output(self, feats, anchor_idx, every_anchor=False):
     """The far head for one anchor index per example `[B]`: far `[B, H, W]`."""
-    return nn.sigmoid(self.far_head(feats, self._embedding(anchor_idx))["depth"].astype(jnp.float32))
+    far = self.far_head(feats, self._embedding(anchor_idx), anchor_term_after_prefix=every_anchor)
+    return nn.sigmoid(far["depth"].astype(jnp.float32))
 
-  def heads(self, feats, anchor_idx):
+  def heads(self, feats, anchor_idx, every_anchor=False):
     """Both heads on encoder features for one anchor index per example `[B]`."""
-    return dict(self.near_outputs(feats, anchor_idx), far=self.far_output(feats, anchor_idx))
+    return dict(self.near_outputs(feats, anchor_idx, every_anchor),
+                far=self.far_output(feats, anchor_idx, every_anchor))
 
   def __call__(self, images, anchor_idx):
     return self.heads(self.pretrained(images), jnp.asarray(anchor_idx, jnp.int32))
 
   def _every_anchor(self, method, feats, batch):
-    """`method(feats, anchor_idx)` for each anchor of the pool, vmapped: outputs `[B, A, ...]`."""
+    """`method(feats, anchor_idx, every_anchor=True)` for each anchor of the pool,
+    vmapped: outputs `[B, A, ...]`."""
     num = len(self.anchors)
     idx = jnp.broadcast_to(jnp.arange(num, dtype=jnp.int32)[:, None], (num, batch))  # [A, B]
-    return nn.vmap(method, variable_axes={"params": None}, split_rngs={"params": False},
+    return nn.vmap(lambda mdl, f, i: method(mdl, f, i, every_anchor=True),
+                   variable_axes={"params": None}, split_rngs={"params": False},
                    in_axes=(None, 0), out_axes=1)(self, feats, idx)
 
   def multi_anchor(self, images):
     feats = self.pretrained(images)
-    return self._every_anchor(lambda mdl, f, i: mdl.heads(f, i), feats, images.shape[0])
+    return self._every_anchor(MetricSolver.heads, feats, images.shape[0])
 
   def auto_heads(self, images):
     feats = self.pretrained(images)
     b = images.shape[0]
-    out = self._every_anchor(lambda mdl, f, i: mdl.near_outputs(f, i), feats, b)
+    out = self._every_anchor(MetricSolver.near_outputs, feats, b)
     largest = max(range(len(self.anchors)), key=lambda i: self.anchors[i])
     out["far"] = self.far_output(feats, jnp.full((b,), largest, jnp.int32))
     return out
