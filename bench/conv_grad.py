@@ -1,12 +1,13 @@
-"""Conv gradients of the DPT heads' shapes: XLA's, msjax's (msjax.models.conv)
-and PyTorch's, alternating in one process.
+"""Convs of the DPT heads' shapes, forward and gradients: XLA's, msjax's
+(msjax.models.conv) and PyTorch's, alternating in one process.
 
   .venv/bin/python bench/conv_grad.py [--runs 5] [--batch 2]
 
 Each side computes, for x `[B, H, W, C_in]` and a 3x3 kernel (padding 1) or a
 1x1 kernel, the forward and both gradients (input and kernel) of
 `conv(relu(x))`, the ViT-S DPT heads' pattern at their resolutions for a
-518x518 input; `kernel_only` rows time the kernel gradient alone. msjax's
+518x518 input; `kernel_only` rows time the kernel gradient alone, and
+`forward` rows the forward alone (PyTorch under `no_grad`). msjax's
 side is `msjax.models.conv.convolve`, what the heads run, compiled with msjax's CPU
 options (`msjax.xla_options`: convolutions XLA's own, not YNNPACK's) as the
 train step is; the `xla` side is `lax.conv_general_dilated` under XLA's defaults. PyTorch is
@@ -59,7 +60,8 @@ def jax_sides(conv_fn, compiler_options=None):
   jit = functools.partial(jax.jit, compiler_options=compiler_options)
   both = jit(lambda x, k, dy: jax.vjp(lambda x_, k_: conv_fn(jax.nn.relu(x_), k_), x, k)[1](dy))
   kernel_only = jit(lambda x, k, dy: jax.vjp(lambda k_: conv_fn(x, k_), k)[1](dy)[0])
-  return both, kernel_only
+  forward = jit(lambda x, k, dy: conv_fn(x, k))
+  return both, kernel_only, forward
 
 
 def seconds(fn) -> float:
@@ -74,8 +76,8 @@ def main() -> int:
   parser.add_argument("--batch", type=int, default=2)
   args = parser.parse_args()
   torch.set_num_threads(os.cpu_count())
-  xla_both, xla_kernel = jax_sides(xla_conv)
-  ours_both, ours_kernel = jax_sides(msjax_conv, xla_options.compiler_options())
+  xla_both, xla_kernel, xla_forward = jax_sides(xla_conv)
+  ours_both, ours_kernel, ours_forward = jax_sides(msjax_conv, xla_options.compiler_options())
   rows = []
   for size, c_in, c_out, side in SHAPES:
     rng = np.random.default_rng(0)
@@ -95,6 +97,10 @@ def main() -> int:
       torch.ops.aten.convolution_backward(tdy, tx.detach(), tk.detach(), None, (1, 1), (side // 2,) * 2, (1, 1),
                                           False, (0, 0), 1, (False, True, False))
 
+    def torch_forward():
+      with torch.no_grad():
+        torch.nn.functional.conv2d(tx, tk, padding=side // 2)
+
     sides = {
         "both": {"xla": lambda: jax.block_until_ready(xla_both(jx, jk, jdy)),
                  "msjax": lambda: jax.block_until_ready(ours_both(jx, jk, jdy)),
@@ -102,6 +108,9 @@ def main() -> int:
         "kernel_only": {"xla": lambda: jax.block_until_ready(xla_kernel(jx, jk, jdy)),
                         "msjax": lambda: jax.block_until_ready(ours_kernel(jx, jk, jdy)),
                         "torch": torch_kernel},
+        "forward": {"xla": lambda: jax.block_until_ready(xla_forward(jx, jk, jdy)),
+                    "msjax": lambda: jax.block_until_ready(ours_forward(jx, jk, jdy)),
+                    "torch": torch_forward},
     }
     reference = xla_kernel(jx, jk, jdy)
     difference = float(jnp.max(jnp.abs(ours_kernel(jx, jk, jdy) - reference)) / jnp.max(jnp.abs(reference)))

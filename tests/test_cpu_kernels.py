@@ -1,5 +1,5 @@
 """msjax's CPU kernels (msjax/kernels: the attention forward and backward, the
-conv kernel gradient): values against NumPy, the model's use of them against
+conv forward and kernel gradient): values against NumPy, the model's use of them against
 XLA's ops, sharded jits, and the fallback where they cannot be built."""
 
 import os
@@ -300,6 +300,70 @@ def test_conv_kernel_gradient_matches_numpy(shape, kernel_hw, padding, out_chann
   np.testing.assert_allclose(got, want, rtol=0, atol=1e-4 * max(1.0, np.abs(want).max() / 10))
 
 
+def numpy_conv(x, kernel, padding):
+  """y[..., h, w, :] = sum over i, j of x_pad[..., h + i, w + j, :] K[i, j] in float64."""
+  lead = x.shape[:-3]
+  x = np.asarray(x, np.float64).reshape(-1, *x.shape[-3:])
+  kh, kw = kernel.shape[:2]
+  xp = np.pad(x, ((0, 0), *padding, (0, 0)))
+  ho, wo = xp.shape[1] - kh + 1, xp.shape[2] - kw + 1
+  out = sum(np.einsum("bhwc,cd->bhwd", xp[:, i:i + ho, j:j + wo], np.asarray(kernel[i, j], np.float64))
+            for i in range(kh) for j in range(kw))
+  return out.reshape(*lead, ho, wo, kernel.shape[-1])
+
+
+@needs_kernels
+@pytest.mark.parametrize("shape, kernel_hw, padding, out_channels", [
+    ((1, 5, 7, 3), (3, 3), ((1, 1), (1, 1)), 16),      # 7 pixels a row: one tile and a ragged one
+    ((2, 9, 12, 32), (3, 3), ((1, 1), (1, 1)), 32),    # the output convs' channels, whole tiles
+    ((2, 70, 19, 48), (3, 3), ((1, 1), (1, 1)), 64),   # layer1_rn's; 8 rows a work item
+    ((2, 20, 13, 5), (1, 1), ((0, 0), (0, 0)), 48),    # one tap
+    ((1, 10, 12, 16), (3, 3), ((0, 2), (2, 0)), 32),   # uneven padding
+    ((1, 12, 9, 16), (3, 3), ((2, 2), (2, 2)), 16),    # an input gradient's padding (kh - 1)
+    ((2, 3, 4, 5, 6), (2, 4), ((1, 0), (3, 0)), 16),   # two leading axes, an uneven kernel
+    ((1, 6, 7, 200), (3, 3), ((1, 1), (1, 1)), 16),    # 600 inputs a tap row: two chunks of the kernel
+])
+def test_conv_forward_matches_numpy(shape, kernel_hw, padding, out_channels):
+  rng = np.random.default_rng(sum(shape))
+  x = rng.normal(size=shape).astype(np.float32)
+  kernel = rng.normal(size=(*kernel_hw, shape[-1], out_channels)).astype(np.float32)
+  assert cpu_conv.forward_supported(x, kernel, padding)
+  got = jax.jit(lambda x, k: cpu_conv.forward(x, k, padding))(x, kernel)
+  want = numpy_conv(x, kernel, padding)
+  assert got.shape == want.shape
+  # Sums of up to 1800 products of N(0, 1) values: float32's rounding.
+  np.testing.assert_allclose(got, want, rtol=0, atol=1e-5 * max(1.0, np.abs(want).max()))
+
+
+@needs_kernels
+def test_conv_forward_under_vmap_with_a_shared_or_a_batched_kernel():
+  """A vmap over images passes the kernel once; a vmap over kernels runs
+  one call per kernel (lax.map)."""
+  rng = np.random.default_rng(4)
+  x = rng.normal(size=(3, 2, 7, 8, 4)).astype(np.float32)
+  kernels = rng.normal(size=(3, 3, 3, 4, 16)).astype(np.float32)
+  padding = ((1, 1), (1, 1))
+  conv_ = lambda x, k: cpu_conv.forward(x, k, padding)
+  over_images = jax.jit(jax.vmap(conv_, in_axes=(0, None)))
+  text = over_images.lower(x, kernels[0]).compile().as_text()
+  assert text.count('custom_call_target="msjax_conv_forward"') == 1 and "while" not in text
+  np.testing.assert_allclose(over_images(x, kernels[0]), numpy_conv(x, kernels[0], padding), rtol=0, atol=1e-4)
+  over_both = jax.jit(jax.vmap(conv_))(x, kernels)
+  for n in range(3):
+    np.testing.assert_allclose(over_both[n], numpy_conv(x[n], kernels[n], padding), rtol=0, atol=1e-4)
+
+
+@needs_kernels
+def test_conv_forward_rejects_output_channels_it_cannot_tile():
+  x, kernel = jnp.ones((1, 4, 4, 3), jnp.float32), jnp.ones((3, 3, 3, 8), jnp.float32)
+  assert not cpu_conv.forward_supported(x, kernel, ((1, 1), (1, 1)))
+  with pytest.raises(Exception, match="C_out a multiple of 16"):
+    jax.block_until_ready(cpu_conv.forward(x, kernel, ((1, 1), (1, 1))))
+  with pytest.raises(ValueError, match="has no output"):
+    cpu_conv.forward(jnp.ones((1, 1, 4, 3), jnp.float32), jnp.ones((3, 3, 3, 16), jnp.float32),
+                     ((0, 0), (1, 1)))
+
+
 @needs_kernels
 def test_conv_kernel_gradient_rejects_channels_it_cannot_tile():
   x, dy = jnp.ones((1, 4, 4, 3), jnp.float32), jnp.ones((1, 4, 4, 8), jnp.float32)
@@ -328,6 +392,27 @@ def test_model_conv_uses_the_kernel_gradient_and_matches_xla(monkeypatch):
       np.testing.assert_allclose(got, expected, rtol=0, atol=1e-4 * float(jnp.abs(expected).max()))
 
 
+@needs_kernels
+def test_model_conv_runs_the_forward_kernel_in_its_forward_and_input_gradient(monkeypatch):
+  rng = np.random.default_rng(6)
+  x = jnp.asarray(rng.normal(size=(2, 15, 20, 16)), jnp.float32)
+  kernel = jnp.asarray(rng.normal(size=(3, 3, 16, 32)) * 0.1, jnp.float32)
+  dy = jnp.asarray(rng.normal(size=(2, 15, 20, 32)), jnp.float32)
+  padding = ((1, 1), (1, 1))
+  value_and_vjp = lambda x, k: (lambda y, vjp: (y, *vjp(dy)))(*jax.vjp(
+      lambda x, k: conv.conv2d(x, k, padding), x, k))
+  y, *want = jax.vjp(lambda x, k: lax.conv_general_dilated(x, k, (1, 1), padding, dimension_numbers=(
+      "NHWC", "HWIO", "NHWC")), x, kernel)
+  want = [y, *want[0](dy)]
+  for forward in (True, False):
+    monkeypatch.setattr(cpu_conv, "FORWARD", forward)
+    compiled = _compiled(value_and_vjp, x, kernel)
+    # The forward, and the input gradient (the output gradient convolved with the flipped kernel).
+    assert compiled.as_text().count('custom_call_target="msjax_conv_forward"') == (2 if forward else 0)
+    for got, expected in zip(compiled(x, kernel), want):
+      np.testing.assert_allclose(got, expected, rtol=0, atol=1e-4 * float(jnp.abs(expected).max()))
+
+
 _SHARDED_CONV = """
 import jax, jax.numpy as jnp, numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
@@ -336,21 +421,23 @@ mesh = Mesh(np.array(jax.devices()), ("data",))
 rng = np.random.default_rng(0)
 x = rng.normal(size=(4, 13, 11, 32)).astype(np.float32)
 kernel = (rng.normal(size=(3, 3, 32, 16)) * 0.1).astype(np.float32)
-grad = jax.jit(jax.grad(lambda x, k: jnp.sum(conv.conv2d(x, k, ((1, 1), (1, 1))) ** 2), argnums=1))
+grad = jax.jit(jax.grad(lambda x, k: jnp.sum(conv.conv2d(x, k, ((1, 1), (1, 1))) ** 2), argnums=(0, 1)))
 sharded = jax.device_put(x, NamedSharding(mesh, P("data")))
 text = grad.lower(sharded, kernel).compile().as_text()
-diff = float(jnp.abs(grad(sharded, kernel) - grad(x, kernel)).max())
-print(text.count('custom_call_target="msjax_conv_kernel_gradient"'), "all-gather" in text, "all-reduce" in text, diff)
+diff = max(float(jnp.abs(a - b).max()) for a, b in zip(grad(sharded, kernel), grad(x, kernel)))
+print(text.count('custom_call_target="msjax_conv_kernel_gradient"'), text.count('custom_call_target="msjax_conv_forward"'),
+      "all-gather" in text, "all-reduce" in text, diff)
 """
 
 
 @needs_kernels
 def test_a_batch_sharded_conv_gradient_runs_the_kernel_on_each_devices_part():
-  """Over 2 CPU devices: each runs the kernel on its own images, and their
-  kernel gradients are summed by one all-reduce: x is never gathered."""
+  """Over 2 CPU devices: each runs the kernels on its own images (the
+  forward and the input gradient with the whole kernel), and their kernel
+  gradients are summed by one all-reduce: x is never gathered."""
   done = _fresh_process(_SHARDED_CONV, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
-  count, gathered, reduced, diff = done.stdout.split()
-  assert (count, gathered, reduced) == ("1", "False", "True"), done.stdout
+  count, forward_count, gathered, reduced, diff = done.stdout.split()
+  assert (count, forward_count, gathered, reduced) == ("1", "2", "False", "True"), done.stdout
   assert float(diff) < 1e-3
 
 
@@ -362,10 +449,13 @@ def test_kernel_gradients_are_bit_exact_from_call_to_call():
   x = rng.normal(size=(2, 64, 40, 32)).astype(np.float32)
   dy = rng.normal(size=(2, 64, 40, 16)).astype(np.float32)
   conv_gradient = jax.jit(lambda x, dy: cpu_conv.kernel_gradient(x, dy, (3, 3, 32, 16), ((1, 1), (1, 1))))
+  kernel = rng.normal(size=(3, 3, 32, 16)).astype(np.float32)
+  conv_forward = jax.jit(lambda x, k: cpu_conv.forward(x, k, ((1, 1), (1, 1))))
   qkv = rng.normal(size=(1, 300, 3 * 16)).astype(np.float32)  # one head: its keys split into groups
   d_out = rng.normal(size=(1, 300, 16)).astype(np.float32)
   out, log_sum_exp = cpu_attention.token_attention_forward(qkv, 1)
   attention_gradient = jax.jit(lambda *a: cpu_attention.token_attention_backward(*a, 1))
-  for gradient, args in ((conv_gradient, (x, dy)), (attention_gradient, (qkv, out, log_sum_exp, d_out))):
+  for gradient, args in ((conv_gradient, (x, dy)), (conv_forward, (x, kernel)),
+                         (attention_gradient, (qkv, out, log_sum_exp, d_out))):
     first = np.asarray(gradient(*args)).tobytes()
     assert all(np.asarray(gradient(*args)).tobytes() == first for _ in range(8))

@@ -13,7 +13,9 @@ rule, core_rank)` wraps `fn(*args)` (the `jax.ffi.ffi_call`):
   gathered to every device.
 
 `core_rank` is the number of the first argument's axes after the leading
-ones.
+ones. The arguments numbered in `shared` (weights) have no leading axes:
+they are passed whole to every device, and under a vmap that batches one of
+them the call runs once per element (`lax.map`).
 """
 
 from __future__ import annotations
@@ -23,18 +25,19 @@ import re
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 from jax.experimental.custom_partitioning import custom_partitioning
 from jax.sharding import NamedSharding, PartitionSpec
 
 
-def batched(fn, rule: str, core_rank: int):
+def batched(fn, rule: str, core_rank: int, shared: tuple[int, ...] = ()):
   @custom_partitioning
   def sharded(*args):
     return fn(*args)
 
   sharded.def_partition(
-      partition=functools.partial(_partition, fn, core_rank),
-      infer_sharding_from_operands=functools.partial(_infer, core_rank),
+      partition=functools.partial(_partition, fn, core_rank, shared),
+      infer_sharding_from_operands=functools.partial(_infer, core_rank, shared),
       sharding_rule=rule,
       # In the order the rule names them: the verifier wants them sorted so.
       need_replication_factors=tuple(dict.fromkeys(re.findall(r"\b[a-z]\b", rule))))
@@ -45,9 +48,14 @@ def batched(fn, rule: str, core_rank: int):
 
   @call.def_vmap
   def _(axis_size, in_batched, *args):
-    args = [x if is_batched else jnp.broadcast_to(x, (axis_size, *x.shape))
-            for x, is_batched in zip(args, in_batched)]
-    out = call(*args)
+    if any(in_batched[i] for i in shared):
+      args = [x if is_batched else jnp.broadcast_to(x, (axis_size, *x.shape))
+              for x, is_batched in zip(args, in_batched)]
+      out = lax.map(lambda one: call(*one), args)
+    else:
+      args = [x if is_batched or i in shared else jnp.broadcast_to(x, (axis_size, *x.shape))
+              for i, (x, is_batched) in enumerate(zip(args, in_batched))]
+      out = call(*args)
     return out, jax.tree.map(lambda _: True, out)
 
   return call
@@ -57,19 +65,20 @@ def _whole_but_leading(mesh, lead, ndim):
   return NamedSharding(mesh, PartitionSpec(*lead, *(None,) * (ndim - len(lead))))
 
 
-def _shardings(core_rank, mesh, arg_shapes, result_shape):
+def _shardings(core_rank, shared, mesh, arg_shapes, result_shape):
   """(the arguments', the results'): the leading axes as the first argument
-  has them, the rest whole."""
+  has them, the rest whole; the shared arguments whole."""
   first = arg_shapes[0]
   lead = (tuple(first.sharding.spec) + (None,) * first.ndim)[:first.ndim - core_rank]
-  args = tuple(_whole_but_leading(mesh, lead, x.ndim) for x in arg_shapes)
+  args = tuple(_whole_but_leading(mesh, () if i in shared else lead, x.ndim)
+               for i, x in enumerate(arg_shapes))
   return args, jax.tree.map(lambda r: _whole_but_leading(mesh, lead, len(r.shape)), result_shape)
 
 
-def _infer(core_rank, mesh, arg_shapes, result_shape):
-  return _shardings(core_rank, mesh, arg_shapes, result_shape)[1]
+def _infer(core_rank, shared, mesh, arg_shapes, result_shape):
+  return _shardings(core_rank, shared, mesh, arg_shapes, result_shape)[1]
 
 
-def _partition(fn, core_rank, mesh, arg_shapes, result_shape):
-  arg_shardings, result_shardings = _shardings(core_rank, mesh, arg_shapes, result_shape)
+def _partition(fn, core_rank, shared, mesh, arg_shapes, result_shape):
+  arg_shardings, result_shardings = _shardings(core_rank, shared, mesh, arg_shapes, result_shape)
   return mesh, fn, result_shardings, arg_shardings

@@ -1,4 +1,4 @@
-"""A stride-1 convolution with a faster kernel gradient on CPU.
+"""A stride-1 convolution with a faster kernel gradient (and forward) on CPU.
 
 XLA:CPU differentiates `lax.conv_general_dilated` with respect to its kernel
 as a convolution over `[C, H, W, B]` layouts: the input and the output
@@ -17,15 +17,17 @@ transposes. All taps are one matmul: x stacked over its kh row shifts times
 dy stacked over its kw column shifts (`kernel_gradient`). The rows are taken
 a cache-sized chunk at a time: over the whole map, the product would read
 its operands from memory, and on this machine memory, not arithmetic, was
-the limit. The forward and the input gradient stay XLA's: they run at the
-forward's speed.
+the limit.
 
-On x86-64 CPUs with AVX2 and FMA, msjax's own kernel
-(msjax/kernels/conv_kernel_gradient_cpu.cc) replaces this form where the
-channels fit its register tile (kw * C_in a multiple of 6, C_out of 16: all
-of the DPT heads' 3x3 convs). Elsewhere on CPU (`lax.platform_dependent`)
+On x86-64 CPUs with AVX2 and FMA, msjax's own kernels replace XLA's ops
+where the channels fit their register tile:
+- the kernel gradient (msjax/kernels/conv_kernel_gradient_cpu.cc) this form,
+  where kw * C_in is a multiple of 6 and C_out of 16;
+- the forward and the input gradient (msjax/kernels/conv_forward_cpu.cc)
+  XLA's convolution, where the output has a multiple of 16 channels.
+All of the DPT heads' 3x3 convs qualify. Elsewhere on CPU (`lax.platform_dependent`)
 this form runs for maps of at least `MIN_CHUNKS` chunks per image; smaller
-maps and GPUs and TPUs keep XLA's kernel gradient.
+maps and GPUs and TPUs keep XLA's ops.
 
 `Conv` is a drop-in for `flax.linen.Conv` with stride 1: the same parameter
 names, shapes and initializers, so checkpoints and the DAv2 converter do
@@ -53,8 +55,17 @@ Padding = tuple[tuple[int, int], tuple[int, int]]
 _NHWC = ("NHWC", "HWIO", "NHWC")
 
 
-def _conv(x, kernel, padding: Padding):
+def _xla_conv(x, kernel, padding: Padding):
   return lax.conv_general_dilated(x, kernel, (1, 1), padding, dimension_numbers=_NHWC)
+
+
+def _conv(x, kernel, padding: Padding):
+  """The forward and the input gradient: msjax's kernel on CPU where it runs
+  (msjax/kernels/conv_forward_cpu.cc), XLA's conv elsewhere."""
+  if cpu_conv.forward_supported(x, kernel, padding):
+    return lax.platform_dependent(x, kernel, cpu=lambda x, k: cpu_conv.forward(x, k, padding),
+                                  default=lambda x, k: _xla_conv(x, k, padding))
+  return _xla_conv(x, kernel, padding)
 
 
 def kernel_gradient(x, dy, kernel_shape: Sequence[int], padding: Padding, chunk: int | None = None):
@@ -134,7 +145,7 @@ def input_gradient(dy, kernel, padding: Padding):
 def _conv2d_bwd(padding, in_loop, residuals, dy):
   x, kernel = residuals
   dx = input_gradient(dy, kernel, padding)
-  xla_gradient = lambda x, dy: jax.vjp(lambda k: _conv(x, k, padding), kernel)[1](dy)[0]
+  xla_gradient = lambda x, dy: jax.vjp(lambda k: _xla_conv(x, k, padding), kernel)[1](dy)[0]
   if cpu_conv.supported(x, dy, kernel.shape, padding):
     # msjax's kernel (msjax/kernels/conv_kernel_gradient_cpu.cc) at every
     # map size: 0.3-0.5x the time of the XLA form below at the DPT heads'
