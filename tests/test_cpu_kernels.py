@@ -242,6 +242,22 @@ def test_a_failed_build_warns_once_and_falls_back(tmp_path):
   assert not list(tmp_path.rglob("*.so"))
 
 
+def test_a_compiler_error_warns_once_and_leaves_nothing_behind(tmp_path):
+  """A compiler that fails (`false`): one warning naming the failed build,
+  and neither a library nor the build's temporary files in the cache."""
+  code = ("import warnings\n"
+          "from msjax.kernels import library\n"
+          "with warnings.catch_warnings(record=True) as caught:\n"
+          "  warnings.simplefilter('always')\n"
+          "  ok = [library.available(), library.available()]\n"
+          "print(ok, [str(w.message) for w in caught])\n")
+  done = _fresh_process(code, CXX="false", MSJAX_CACHE_DIR=str(tmp_path))
+  assert done.stdout.startswith("[False, False] [\"msjax's CPU kernels are off (building msjax's CPU kernels "
+                                "failed: false"), done.stdout + done.stderr
+  assert done.stdout.count("CPU kernels are off") == 1
+  assert [p.name for p in tmp_path.rglob("*")] == ["kernels"]
+
+
 def test_kernels_can_be_turned_off_without_a_warning(tmp_path):
   code = ("import warnings\nwarnings.simplefilter('error')\n"
           "from msjax.kernels import library\nprint(library.available())\n")

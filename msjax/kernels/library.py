@@ -75,17 +75,25 @@ def build(compiler: str | None = None) -> str:
   if os.path.exists(path):
     return path
   os.makedirs(os.path.dirname(path), exist_ok=True)
-  # Built under a temporary name and renamed: processes building at once
+  # Built in a temporary directory and renamed: processes building at once
   # never load a half-written library.
-  fd, partial = tempfile.mkstemp(suffix=".so", dir=os.path.dirname(path))
-  os.close(fd)
-  command = [compiler, *FLAGS, "-I", jax.ffi.include_dir(), "-I", os.path.dirname(os.path.dirname(_HERE)),
-             *(os.path.join(_HERE, name) for name in SOURCES), "-o", partial]
-  done = subprocess.run(command, capture_output=True, text=True)
-  if done.returncode != 0:
-    os.unlink(partial)
-    raise RuntimeError(f"building msjax's CPU kernels failed: {' '.join(command)}\n{done.stderr[-4000:]}")
-  os.replace(partial, path)
+  with tempfile.TemporaryDirectory(dir=os.path.dirname(path)) as work:
+    # One compiler per source, all at once (a cold build took 21 s with the
+    # four compiled one after another), then one link.
+    objects = [os.path.join(work, f"{name}.o") for name in SOURCES]
+    commands = [[compiler, *FLAGS, "-I", jax.ffi.include_dir(), "-I", os.path.dirname(os.path.dirname(_HERE)),
+                 "-c", os.path.join(_HERE, name), "-o", obj] for name, obj in zip(SOURCES, objects)]
+    partial = os.path.join(work, "msjax_kernels.so")
+    running = [subprocess.Popen(c, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for c in commands]
+    errors = [process.communicate()[1] for process in running]  # all finish before any error is raised
+    for command, process, stderr in zip(commands, running, errors):
+      if process.returncode != 0:
+        raise RuntimeError(f"building msjax's CPU kernels failed: {' '.join(command)}\n{stderr[-4000:]}")
+    link = [compiler, *FLAGS, *objects, "-o", partial]
+    done = subprocess.run(link, capture_output=True, text=True)
+    if done.returncode != 0:
+      raise RuntimeError(f"building msjax's CPU kernels failed: {' '.join(link)}\n{done.stderr[-4000:]}")
+    os.replace(partial, path)
   return path
 
 
