@@ -30,6 +30,7 @@ import os
 import platform
 import statistics
 import time
+from unittest import mock
 
 import flax
 import jax
@@ -41,6 +42,7 @@ from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, D
 
 from msjax import xla_options
 from msjax.convert import dav2
+from msjax.kernels import conv as cpu_conv
 from msjax.models import ANCHORS, ENCODERS, HEADS, attention, build_model, output_layers
 
 MATMUL_SIDE = 2048
@@ -87,10 +89,10 @@ def matmul_gflops(runs: int) -> float:
 
 def flops(fn, params, x) -> float:
   """XLA's FLOP count of one call of the jitted `fn`, traced afresh with the
-  attention batched over heads and the heads' output layers unrolled
+  attention batched over heads, the heads' output layers unrolled
   (`attention.batched_heads`, `output_layers.unrolled`: XLA counts the
-  body of a loop once)."""
-  with attention.batched_heads(), output_layers.unrolled():
+  body of a loop once) and XLA's convs (it counts no custom call's work)."""
+  with attention.batched_heads(), output_layers.unrolled(), mock.patch.object(cpu_conv, "ENABLED", False):
     cost = jax.jit(lambda *a: fn.__wrapped__(*a)).lower(params, x).compile().cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
   return float(cost.get("flops", float("nan")))

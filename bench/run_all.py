@@ -1,7 +1,7 @@
 """Every benchmark, one after another: `make bench`. Writes each one's JSON to
 `--out` (bench/results/ by default) and prints a one-line summary per run.
 
-  .venv/bin/python bench/run_all.py [--out bench/results] [--quick]
+  .venv/bin/python bench/run_all.py [--out bench/results] [--quick] [--only forward_,matmul]
 
 Runs: the 518x518 batch-1 forward against PyTorch (bench/forward.py, float32
 sides), the
@@ -59,10 +59,18 @@ def main() -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--out", default=os.path.join(HERE, "results"))
   parser.add_argument("--quick", action="store_true")
+  parser.add_argument("--only", default=None,
+                      help="comma-separated job names or prefixes (e.g. forward_): rerun just those")
   args = parser.parse_args()
   os.makedirs(args.out, exist_ok=True)
+  selected = jobs(args.quick)
+  if args.only:
+    prefixes = args.only.split(",")
+    selected = [(name, argv) for name, argv in selected if any(name.startswith(p) for p in prefixes)]
+    if not selected:
+      parser.error(f"--only {args.only}: no job of {[name for name, _ in jobs(args.quick)]}")
   failed = []
-  for name, argv in jobs(args.quick):
+  for name, argv in selected:
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, os.path.join(HERE, argv[0]), *argv[1:]],
                           capture_output=True, text=True)

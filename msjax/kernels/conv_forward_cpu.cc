@@ -24,6 +24,7 @@
 #include <string>
 #include <vector>
 
+#include "msjax/kernels/conv_shape.h"
 #include "msjax/kernels/parallel_for.h"
 #include "msjax/kernels/simd.h"
 #include "xla/ffi/api/ffi.h"
@@ -42,12 +43,9 @@ constexpr int64_t kMinItems = 16;       // fewer rows per item below this many i
 // stays in L1 while every tile of the row reads it.
 constexpr int64_t kChunk = 384;
 
-struct Problem {
+struct Problem : msjax::ConvShape {
   const float *x, *kernel;
   float* y;
-  int64_t batch, height, width, channels;       // x
-  int64_t out_height, out_width, out_channels;  // y
-  int64_t kh, kw, top, left;
   int64_t tiles() const { return (out_width + kTileRows - 1) / kTileRows; }  // pixel tiles of a row
   // A scratch row holds the last tile's whole window, past the padding too.
   int64_t padded_width() const { return tiles() * kTileRows + kw - 1; }
@@ -69,19 +67,7 @@ void RowBlock(const Problem& p, int64_t item, Scratch& s) {
   const int64_t b = item / blocks, first = (item % blocks) * per_item;
   const int64_t rows = std::min(per_item, p.out_height - first);
   const int64_t row_floats = p.padded_width() * p.channels;
-  // Padded input rows first - top .. first + rows + kh - 1 - top: zeros
-  // outside the image, in the left and right padding and past it.
-  for (int64_t r = 0; r < rows + p.kh - 1; ++r) {
-    float* dst = s.rows.data() + r * row_floats;
-    const int64_t y = first + r - p.top;
-    std::fill_n(dst, row_floats, 0.0f);
-    if (y < 0 || y >= p.height) continue;
-    const int64_t x0 = std::max<int64_t>(0, -p.left), x1 = std::min(p.width, p.padded_width() - p.left);
-    if (x1 > x0) {
-      std::copy_n(p.x + ((b * p.height + y) * p.width + x0) * p.channels, (x1 - x0) * p.channels,
-                  dst + (x0 + p.left) * p.channels);
-    }
-  }
+  msjax::CopyPaddedRows(p, p.x, b, first, rows + p.kh - 1, p.padded_width(), s.rows.data());
   const int64_t block = p.kw * p.channels;  // one output pixel's inputs for one row of taps
   const int64_t d_channels = p.out_channels;
   const int64_t last = p.tiles() - 1;
@@ -112,33 +98,20 @@ void RowBlock(const Problem& p, int64_t item, Scratch& s) {
 
 ffi::Error ConvForward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> kernel, int64_t top,
                        int64_t left, ffi::ResultBuffer<ffi::F32> y) {
-  const auto xd = x.dimensions(), kd = kernel.dimensions(), yd = y->dimensions();
-  const size_t rank = xd.size();
-  constexpr const char* kName = "msjax_conv_forward: ";
-  if (rank < 3 || yd.size() != rank || kd.size() != 4) {
-    return ffi::Error::InvalidArgument(std::string(kName) +
-                                       "x and y must be [..., H, W, C] of the same rank, the kernel [kh, kw, C, D]");
-  }
+  const auto kd = kernel.dimensions();
+  const std::string name = "msjax_conv_forward";
+  if (kd.size() != 4) return ffi::Error::InvalidArgument(name + ": the kernel must be [kh, kw, C_in, C_out]");
   Problem p;
+  if (ffi::Error error = msjax::ReadConvShape(x.dimensions(), y->dimensions(), kd[0], kd[1], top, left, name, "y", p);
+      error.failure()) {
+    return error;
+  }
+  if (kd[2] != p.channels || kd[3] != p.out_channels || p.out_channels % kTileCols != 0) {
+    return ffi::Error::InvalidArgument(name + ": the kernel must be [kh, kw, C_in, C_out] with C_out a multiple of 16");
+  }
   p.x = x.typed_data();
   p.kernel = kernel.typed_data();
   p.y = y->typed_data();
-  p.batch = 1;  // every leading axis (a vmap's too) counts as batch
-  for (size_t a = 0; a + 3 < rank; ++a) {
-    if (xd[a] != yd[a]) return ffi::Error::InvalidArgument(std::string(kName) + "x and y differ in a leading axis");
-    p.batch *= xd[a];
-  }
-  p.height = xd[rank - 3], p.width = xd[rank - 2], p.channels = xd[rank - 1];
-  p.out_height = yd[rank - 3], p.out_width = yd[rank - 2], p.out_channels = yd[rank - 1];
-  p.kh = kd[0], p.kw = kd[1], p.top = top, p.left = left;
-  if (kd[2] != p.channels || kd[3] != p.out_channels || p.out_channels % kTileCols != 0) {
-    return ffi::Error::InvalidArgument(std::string(kName) +
-                                       "the kernel must be [kh, kw, C_in, C_out] with C_out a multiple of 16");
-  }
-  if (p.kh <= 0 || p.kw <= 0 || top < 0 || left < 0 || p.out_height + p.kh - 1 < p.height + top ||
-      p.out_width + p.kw - 1 < p.width + left) {
-    return ffi::Error::InvalidArgument(std::string(kName) + "y's shape does not match x, the kernel and the padding");
-  }
   if (p.batch == 0 || p.out_height == 0 || p.out_width == 0) return ffi::Error::Success();
   msjax::ParallelFor(pool, p.batch * p.blocks(), [&] {
     return [&p, scratch = std::make_shared<Scratch>(p)](int64_t item) { RowBlock(p, item, *scratch); };

@@ -26,6 +26,7 @@
 #include <string>
 #include <vector>
 
+#include "msjax/kernels/conv_shape.h"
 #include "msjax/kernels/parallel_for.h"
 #include "msjax/kernels/simd.h"
 #include "xla/ffi/api/ffi.h"
@@ -40,11 +41,8 @@ using msjax::Tile;
 
 constexpr int64_t kRowsPerItem = 8;  // output rows per work item
 
-struct Problem {
+struct Problem : msjax::ConvShape {
   const float *x, *dy;
-  int64_t batch, height, width, channels;        // x
-  int64_t out_height, out_width, out_channels;   // dy
-  int64_t kh, kw, top, left;
   int64_t padded_width() const { return out_width + kw - 1; }
   int64_t taps_floats() const { return kh * kw * channels * out_channels; }  // one image's dK
 };
@@ -61,19 +59,7 @@ void RowBlock(const Problem& p, int64_t item, Scratch& s, float* d_kernel) {
   const int64_t b = item / blocks, first = (item % blocks) * kRowsPerItem;
   const int64_t rows = std::min(kRowsPerItem, p.out_height - first);
   const int64_t row_floats = p.padded_width() * p.channels;
-  // Padded input rows first - top .. first + rows + kh - 1 - top: zeros
-  // outside the image and in the left and right padding.
-  for (int64_t r = 0; r < rows + p.kh - 1; ++r) {
-    float* dst = s.rows.data() + r * row_floats;
-    const int64_t y = first + r - p.top;
-    std::fill_n(dst, row_floats, 0.0f);
-    if (y < 0 || y >= p.height) continue;
-    const int64_t x0 = std::max<int64_t>(0, -p.left), x1 = std::min(p.width, p.padded_width() - p.left);
-    if (x1 > x0) {
-      std::copy_n(p.x + ((b * p.height + y) * p.width + x0) * p.channels, (x1 - x0) * p.channels,
-                  dst + (x0 + p.left) * p.channels);
-    }
-  }
+  msjax::CopyPaddedRows(p, p.x, b, first, rows + p.kh - 1, p.padded_width(), s.rows.data());
   const int64_t block = p.kw * p.channels;  // dK's rows for one row of taps
   std::fill_n(d_kernel, p.taps_floats(), 0.0f);
   for (int64_t r = 0; r < rows; ++r) {
@@ -94,30 +80,17 @@ void RowBlock(const Problem& p, int64_t item, Scratch& s, float* d_kernel) {
 ffi::Error ConvKernelGradient(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy,
                               int64_t kh, int64_t kw, int64_t top, int64_t left,
                               ffi::ResultBuffer<ffi::F32> d_kernel) {
-  const auto xd = x.dimensions(), dyd = dy.dimensions();
-  const size_t rank = xd.size();
-  constexpr const char* kName = "msjax_conv_kernel_gradient: ";
-  if (rank < 3 || dyd.size() != rank) {
-    return ffi::Error::InvalidArgument(std::string(kName) + "x and dy must be [..., H, W, C] of the same rank");
-  }
+  const std::string name = "msjax_conv_kernel_gradient";
   Problem p;
+  if (ffi::Error error = msjax::ReadConvShape(x.dimensions(), dy.dimensions(), kh, kw, top, left, name, "dy", p);
+      error.failure()) {
+    return error;
+  }
+  if ((kw * p.channels) % kTileRows != 0 || p.out_channels % kTileCols != 0) {
+    return ffi::Error::InvalidArgument(name + ": kw * C_in must be a multiple of 6 and C_out of 16");
+  }
   p.x = x.typed_data();
   p.dy = dy.typed_data();
-  p.batch = 1;  // every leading axis (a vmap's too) counts as batch
-  for (size_t a = 0; a + 3 < rank; ++a) {
-    if (xd[a] != dyd[a]) return ffi::Error::InvalidArgument(std::string(kName) + "x and dy differ in a leading axis");
-    p.batch *= xd[a];
-  }
-  p.height = xd[rank - 3], p.width = xd[rank - 2], p.channels = xd[rank - 1];
-  p.out_height = dyd[rank - 3], p.out_width = dyd[rank - 2], p.out_channels = dyd[rank - 1];
-  p.kh = kh, p.kw = kw, p.top = top, p.left = left;
-  if ((kw * p.channels) % kTileRows != 0 || p.out_channels % kTileCols != 0) {
-    return ffi::Error::InvalidArgument(std::string(kName) + "kw * C_in must be a multiple of 6 and C_out of 16");
-  }
-  if (kh <= 0 || kw <= 0 || top < 0 || left < 0 || p.out_height + kh - 1 < p.height + top ||
-      p.out_width + kw - 1 < p.width + left) {
-    return ffi::Error::InvalidArgument(std::string(kName) + "dy's shape does not match x, the kernel and the padding");
-  }
   float* out = d_kernel->typed_data();
   std::fill_n(out, p.batch * p.taps_floats(), 0.0f);
   if (p.batch == 0 || p.out_height == 0 || p.out_width == 0) return ffi::Error::Success();

@@ -27,7 +27,7 @@ import warnings
 import jax
 
 SOURCES = ("attention_cpu.cc", "attention_backward_cpu.cc", "conv_forward_cpu.cc", "conv_kernel_gradient_cpu.cc")
-HEADERS = ("parallel_for.h", "qkv_shape.h", "simd.h")
+HEADERS = ("conv_shape.h", "parallel_for.h", "qkv_shape.h", "simd.h")
 TARGETS = {"msjax_token_attention_forward": "MsjaxTokenAttentionForward",
            "msjax_token_attention_backward": "MsjaxTokenAttentionBackward",
            "msjax_conv_forward": "MsjaxConvForward",
