@@ -29,8 +29,6 @@ from msjax.kernels import library
 from msjax.kernels.batched import batched
 
 ENABLED = True  # read when a program is traced: False keeps XLA's ops for both (an A/B in one process)
-
-
 FORWARD = True  # the same for the forward kernel alone
 
 
