@@ -66,14 +66,20 @@ CASES = [
     ((2, 3, 3, 2), (Stage((6, 6), False), Stage((11, 14), True)), (2, 2, 3), 1),
     # Channels that msjax's CPU conv kernel gradient tiles (kw * C_in % 6, C_out % 16), as the heads'.
     ((1, 4, 5, 16), (Stage((8, 10), False), Stage((13, 15), True)), (16, 16, 16), 1),
+    # Columns kept (W = w) and then downsampled: the stages that convolve after the upsample.
+    ((1, 6, 8, 3), (Stage((9, 8), False), Stage((12, 5), True)), (3, 4, 2), 1),
 ]
 # Bytes per band: one row per band, a few bands of uneven split, and the whole map in one band.
 BAND_BYTES = (1, 700, 1 << 30)
 
 
+@pytest.mark.parametrize("conv_first", (True, False))
 @pytest.mark.parametrize("band_bytes", BAND_BYTES)
 @pytest.mark.parametrize("shape,stages,channels,n", CASES)
-def test_values_match_numpy(shape, stages, channels, n, band_bytes):
+def test_values_match_numpy(shape, stages, channels, n, band_bytes, conv_first, monkeypatch):
+  """Both forms of a stage: the conv before the column upsample (the forward's
+  default where the columns are upsampled) and after it."""
+  monkeypatch.setattr(output_layers, "CONV_BEFORE_COLUMN_UPSAMPLE", conv_first)
   rng = np.random.default_rng(0)
   x = jnp.asarray(rng.normal(size=shape), jnp.float32)
   convs, outputs = make_weights(rng, channels, n)
@@ -151,18 +157,24 @@ def test_banding_bounds_the_planned_memory_of_the_gradient():
   assert banded < whole / 2 and banded < one_band / 3, (banded / full_map, one_band / full_map, whole / full_map)
 
 
-def test_unrolled_counts_every_band_for_the_cost_analysis():
+@pytest.mark.parametrize("conv_first", (True, False))
+def test_unrolled_counts_every_band_for_the_cost_analysis(conv_first, monkeypatch):
   """XLA counts a loop's body once: banded, the FLOP count falls short of the
-  convs' own; traced within unrolled() it counts every band (the same values)."""
+  convs' own; traced within unrolled() it counts every band (the same values).
+  Conv first, a stage's 3x3 conv runs as a [3, 1, C, 3 D] conv on its input's w
+  columns: w / W of the multiply-adds."""
+  monkeypatch.setattr(output_layers, "CONV_BEFORE_COLUMN_UPSAMPLE", conv_first)
   rng = np.random.default_rng(4)
   shape, stages, channels, n = CASES[0]  # [2, 5, 6, 4] -> (10, 12) 4 -> 3 -> (29, 31) 3 -> 5 -> 2
   x = jnp.asarray(rng.normal(size=shape), jnp.float32)
   convs, outputs = make_weights(rng, channels, n)
-  conv_flops = 2 * 2 * (10 * 12 * 9 * 4 * 3 + 29 * 31 * 9 * 3 * 5 + 29 * 31 * 5 * 2)
+  columns = (6, 12) if conv_first else (12, 31)  # the columns each stage's conv runs on
+  conv_flops = 2 * 2 * (10 * columns[0] * 9 * 4 * 3 + 29 * columns[1] * 9 * 3 * 5 + 29 * 31 * 5 * 2)
   f = lambda: jax.jit(lambda x: output_layers.output_layers(x, stages, convs, outputs, 700))
   banded, banded_values = f().lower(x).compile().cost_analysis()["flops"], f()(x)
   with output_layers.unrolled():
     g = f()
     unrolled = g.lower(x).compile().cost_analysis()["flops"]
   np.testing.assert_allclose(g(x), banded_values, rtol=1e-6, atol=1e-6)
-  assert banded < conv_flops / 2 < conv_flops <= unrolled < 1.5 * conv_flops, (banded, unrolled, conv_flops)
+  # Above the convs' count: the resamplings (6 taps a pixel, conv first) and the bands' halos.
+  assert banded < conv_flops / 2 < conv_flops <= unrolled < 2 * conv_flops, (banded, unrolled, conv_flops)

@@ -20,6 +20,24 @@ cannot move it into the forward (msjax/models/recompute.py).
 A band's row interpolation is a matmul with its rows of the `[H, h]`
 interpolation matrix, whose zero rows above and below the image are the
 next conv's zero padding; its column interpolation is layers.resample_axis.
+
+The forward upsamples a band's columns after the conv, not before: the
+conv's column taps j and its channel mixing commute with the (linear,
+per-channel) column interpolation U,
+
+  out[:, q] = sum_j up(x)[:, q + j - 1] K[:, j] = sum_j up(x K[:, j])[:, q + j - 1],
+
+so a conv with kernel `[3, 1, C, 3 D]` (K's column taps stacked as output
+channels) runs on the w input columns, and one resampling of 6 taps (2
+interpolation taps for each of the 3 column taps, `conv_column_taps`)
+upsamples and sums. That is w / W of the conv's FLOPs: 0.5 and 0.57 at
+the two stages of a DPT head, 3.7 of a ViT-S head's 20.4 GFLOP at 518x518.
+The backward recomputes and differentiates the upsample-then-conv form: its
+3x3 kernel gradient has msjax's CPU kernel, the [3, 1] conv's does not (kw
+C_in is not a multiple of 6), and autodiff of the conv-first form was
+1.3-2.8x slower. A custom VJP that recomputed conv first and took the
+upsample-then-conv's gradients was slower too: 598 against 531 ms for the
+two stages at 518x518, batch 2.
 """
 
 from __future__ import annotations
@@ -40,6 +58,11 @@ from msjax.models import conv, layers
 # with XLA's own convs (msjax.xla_options), the train step took 1.04x with
 # 1 MiB and 1.00x with 16 MiB (bench/ab_setting.py, 8 pairs each).
 BAND_BYTES = 4 * 1024 * 1024
+
+# The forward's conv before the column upsample (above), where a stage
+# upsamples its columns; False: upsample, then the 3x3 conv (for A/Bs,
+# bench/ab_setting.py; read when a function is traced).
+CONV_BEFORE_COLUMN_UPSAMPLE = True
 
 
 _UNROLLED = [False]
@@ -103,13 +126,49 @@ def plan(in_rows: int, stages: Sequence[Stage], row_bytes: int, band_bytes: int 
   return rows, windows
 
 
-def _band(x_rows, interpolations, weights, stages, column_taps):
-  """One band: the input's rows `[B, span, w, C]` -> `[B, rows, W, n]`."""
+def conv_column_taps(in_size: int, out_size: int, kernel_width: int = 3):
+  """Taps (indices `[out, 2 kw]`, weights `[out, 2 kw]`) of the resampling
+  that turns a conv's output on the `in_size` columns, its kw column taps
+  as channel blocks (a `[.., in_size * kw, D]` map, index column * kw + j),
+  into the conv of the upsampled map (align_corners; `kernel_width // 2`
+  zero columns of padding on the left, the rest on the right)."""
+  indices, weights = layers.linear_taps(in_size, out_size, True, None)
+  q = np.arange(out_size)
+  tap_indices, tap_weights = [], []
+  for j in range(kernel_width):
+    p = q + j - kernel_width // 2  # the upsampled column that tap j reads
+    inside = ((p >= 0) & (p < out_size))[:, None]
+    p = np.clip(p, 0, out_size - 1)
+    tap_indices.append(indices[p] * kernel_width + j)
+    tap_weights.append(np.where(inside, weights[p], 0))
+  return np.concatenate(tap_indices, 1), np.concatenate(tap_weights, 1).astype(np.float32)
+
+
+def _conv_then_upsample_columns(x_rows, kernel, taps):
+  """`[B, rows + 2, w, C]` -> `[B, rows, W, D]`: the 3x3 conv (column padding 1)
+  of the column-upsampled map, as a `[3, 1, C, 3 D]` conv on the w columns
+  and the 6-tap resampling of `conv_column_taps`."""
+  kh, kw, c, d = kernel.shape
+  stacked = jnp.transpose(kernel, (0, 2, 1, 3)).reshape(kh, 1, c, kw * d)  # [i, 1, c, (j, d)]
+  y = conv.conv2d(x_rows, stacked, ((0, 0), (0, 0)), True)  # [B, rows, w, kw D], in the bands' loop
+  y = y.reshape(*y.shape[:2], y.shape[2] * kw, d)
+  return layers.resample_axis(y, 2, *taps)
+
+
+def _band(x_rows, interpolations, weights, stages, column_taps, conv_first):
+  """One band: the input's rows `[B, span, w, C]` -> `[B, rows, W, n]`.
+  `conv_first[k]`: stage k convolves before its column upsample, with
+  `column_taps[k]` from `conv_column_taps` (else layers.linear_taps)."""
   *convs, (out_kernel, out_bias) = weights
-  for stage, interpolation, (kernel, bias), taps in zip(stages, interpolations, convs, column_taps):
-    x_rows = jnp.einsum("rs,bswc->brwc", interpolation.astype(x_rows.dtype), x_rows)
-    x_rows = layers.resample_axis(x_rows, 2, *taps)  # [B, rows + 2, W, C]: the halo pads the rows
-    x_rows = conv.conv2d(x_rows, kernel, ((0, 0), (1, 1)), True) + bias  # in the bands' loop
+  for stage, interpolation, (kernel, bias), taps, first in zip(stages, interpolations, convs, column_taps,
+                                                                conv_first):
+    x_rows = jnp.einsum("rs,bswc->brwc", interpolation.astype(x_rows.dtype), x_rows)  # [B, rows + 2, w, C]
+    if first:
+      x_rows = _conv_then_upsample_columns(x_rows, kernel, taps)
+    else:
+      x_rows = layers.resample_axis(x_rows, 2, *taps)  # [B, rows + 2, W, C]: the halo pads the rows
+      x_rows = conv.conv2d(x_rows, kernel, ((0, 0), (1, 1)), True)  # in the bands' loop
+    x_rows = x_rows + bias
     if stage.relu:
       x_rows = nn.relu(x_rows)
   return jnp.einsum("brwc,cn->brwn", x_rows, out_kernel) + out_bias
@@ -125,15 +184,23 @@ def output_layers(x, stages: Sequence[Stage], convs, outputs, band_bytes: int | 
   n = outputs[0].shape[-1]
   rows, windows = plan(in_h, stages, out_w * convs[-1][0].shape[2] * x.dtype.itemsize, band_bytes)
   widths = [in_w] + [s.size[1] for s in stages]
+  upsample_first = [False] * len(stages)
   column_taps = [layers.linear_taps(widths[k], widths[k + 1], True, None) for k in range(len(stages))]
+  # The forward's stages: conv first where the columns are upsampled (w < W).
+  conv_first = [CONV_BEFORE_COLUMN_UPSAMPLE and widths[k] < widths[k + 1] for k in range(len(stages))]
+  forward_taps = [conv_column_taps(widths[k], widths[k + 1], convs[k][0].shape[1]) if first else taps
+                  for k, (first, taps) in enumerate(zip(conv_first, column_taps))]
   interpolations = tuple(jnp.asarray(w.interpolation) for w in windows)
   starts, span = jnp.asarray(windows[0].starts), windows[0].interpolation.shape[-1]
   rows_of = lambda a, start: lax.dynamic_slice_in_dim(a, start, span, axis=1)
-  band = lambda x_rows, interpolation_k, weights: _band(x_rows, interpolation_k, weights, stages, column_taps)
+  band = lambda x_rows, interpolation_k, weights: _band(x_rows, interpolation_k, weights, stages, column_taps,
+                                                        upsample_first)
+  forward_band = lambda x_rows, interpolation_k, weights: _band(x_rows, interpolation_k, weights, stages,
+                                                                forward_taps, conv_first)
 
   @jax.custom_vjp
   def banded(x, weights):
-    one = lambda k: band(rows_of(x, k[0]), k[1], weights)
+    one = lambda k: forward_band(rows_of(x, k[0]), k[1], weights)
     if _UNROLLED[0]:
       per_band = jnp.stack([one(jax.tree.map(lambda a: a[i], (starts, interpolations)))
                             for i in range(len(windows[0].starts))])
