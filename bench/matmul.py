@@ -6,14 +6,15 @@ bfloat16, and in bfloat16 accumulating into float32
 in JAX; PyTorch's float32 and bfloat16 matmuls beside them. All sides
 alternate, medians of `--runs`; prints one JSON object with GFLOP/s.
 
-A side whose warm-up call takes over `--slow-s` seconds is timed by that
-call alone: on a CPU without bfloat16 instructions (AVX2 only, as the AMD
-EPYC 7002 this ran on on 2026-12-18) PyTorch's bfloat16 matmul ran at
-0.3-0.7 GFLOP/s, up to a minute a call at 2048, and eight calls of it took
-most of `make bench`'s 15 minutes. `runs_per_side` says how many calls
-each side's median is over.
+Each side is first called once at `--probe-side`. One whose probe says a
+call at `--side` would take over `--slow-s` seconds is timed at the probe's
+side instead (`side_per_side`): on a CPU without bfloat16 instructions
+(AVX2 only, as the AMD EPYC 7002 this ran on on 2026-12-18) PyTorch's
+bfloat16 matmul ran at 0.3-0.7 GFLOP/s, about a minute a call at 2048; one
+such call was over a minute of `make bench`'s 15, and eight had been most
+of them.
 
-  python bench/matmul.py [--side 2048] [--runs 7] [--slow-s 2]
+  python bench/matmul.py [--side 2048] [--runs 7] [--slow-s 2] [--probe-side 512]
 """
 
 from __future__ import annotations
@@ -36,37 +37,50 @@ def main():
   parser.add_argument("--side", type=int, default=2048)
   parser.add_argument("--runs", type=int, default=7)
   parser.add_argument("--slow-s", type=float, default=2.0,
-                      help="a side whose warm-up call takes longer is timed once")
+                      help="a side whose call at --side would take longer is timed at --probe-side")
+  parser.add_argument("--probe-side", type=int, default=512)
   args = parser.parse_args()
   n = args.side
   a = np.random.default_rng(0).normal(size=(n, n)).astype(np.float32)
   a32, a16 = jnp.asarray(a), jnp.asarray(a, jnp.bfloat16)
-  t32, t16 = torch.from_numpy(a), torch.from_numpy(a).to(torch.bfloat16)
   sides = {
       "xla_float32": (jax.jit(jnp.matmul), a32),
       "xla_bfloat16_out_bfloat16": (jax.jit(jnp.matmul), a16),
       "xla_bfloat16_accumulate_float32": (
           jax.jit(lambda x, y: jnp.matmul(x, y, preferred_element_type=jnp.float32)), a16),
   }
-  calls = {name: (lambda f=f, x=x: jax.block_until_ready(f(x, x))) for name, (f, x) in sides.items()}
-  calls["torch_float32"] = lambda: torch.mm(t32, t32)
-  calls["torch_bfloat16"] = lambda: torch.mm(t16, t16)
+
+  def call_at(name, side):
+    """One side's call on the top-left `side x side` block of the operand."""
+    if name.startswith("torch"):
+      t = torch.from_numpy(np.ascontiguousarray(a[:side, :side]))
+      t = t.to(torch.bfloat16) if name == "torch_bfloat16" else t
+      return lambda: torch.mm(t, t)
+    f, x = sides[name]
+    x = x[:side, :side]
+    return lambda: jax.block_until_ready(f(x, x))
+
+  names = [*sides, "torch_float32", "torch_bfloat16"]
   with torch.no_grad():
-    warm_up = {}
-    for name, call in calls.items():
+    side_of = {}
+    for name in names:  # the probe also compiles the probe's side; the warm-up below compiles n
+      probe = call_at(name, args.probe_side)
+      probe()
       tic = time.perf_counter()
+      probe()
+      estimate = (time.perf_counter() - tic) * (n / args.probe_side) ** 3
+      side_of[name] = args.probe_side if estimate > args.slow_s else n
+    calls = {name: call_at(name, side_of[name]) for name in names}
+    for call in calls.values():
       call()
-      warm_up[name] = time.perf_counter() - tic
-    slow = {name for name, seconds in warm_up.items() if seconds > args.slow_s}
-    times = {name: [warm_up[name]] if name in slow else [] for name in calls}
+    times = {name: [] for name in calls}
     for _ in range(args.runs):
       for name, call in calls.items():
-        if name not in slow:
-          tic = time.perf_counter()
-          call()
-          times[name].append(time.perf_counter() - tic)
+        tic = time.perf_counter()
+        call()
+        times[name].append(time.perf_counter() - tic)
     runs = {name: len(samples) for name, samples in times.items()}
-  gflops = {name: 2 * n ** 3 / statistics.median(t) / 1e9 for name, t in times.items()}
+  gflops = {name: 2 * side_of[name] ** 3 / statistics.median(t) / 1e9 for name, t in times.items()}
   # How far each rounds: the largest difference from a float64 product, over its largest entry.
   exact = a.astype(np.float64) @ a.astype(np.float64)
   outputs = {"xla_float32": sides["xla_float32"][0](a32, a32),
@@ -75,7 +89,8 @@ def main():
   error = {name: float(np.abs(np.asarray(out, np.float64) - exact).max() / np.abs(exact).max())
            for name, out in outputs.items()}
   print(json.dumps({
-      "benchmark": "matmul", "side": n, "runs": args.runs, "runs_per_side": runs, "gflop_s": gflops,
+      "benchmark": "matmul", "side": n, "runs": args.runs, "runs_per_side": runs,
+      "side_per_side": side_of, "gflop_s": gflops,
       "times_s": times, "max_error_over_max_entry": error,
       "versions": {"jax": jax.__version__, "torch": torch.__version__},
       "machine": {"cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),

@@ -16,6 +16,7 @@ PyTorch side's per-op profile (bench/torch_profile.py), the data pipeline (bench
 measured" without one). Not here, as it takes ~16 minutes of fresh
 processes: the allocator comparison (bench/allocator.py).
 `--quick` lowers the run counts (a smoke test, not numbers to publish).
+`run_all.json` in `--out` holds each job's wall time and the total.
 """
 
 from __future__ import annotations
@@ -69,12 +70,13 @@ def main() -> int:
     selected = [(name, argv) for name, argv in selected if any(name.startswith(p) for p in prefixes)]
     if not selected:
       parser.error(f"--only {args.only}: no job of {[name for name, _ in jobs(args.quick)]}")
-  failed = []
+  failed, walls, start_time = [], {}, time.perf_counter()
   for name, argv in selected:
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, os.path.join(HERE, argv[0]), *argv[1:]],
                           capture_output=True, text=True)
     wall = time.perf_counter() - t0
+    walls[name] = round(wall, 1)
     start = proc.stdout.find("{")
     if start < 0:
       # gpu.py exits 2 with its "not measured" JSON; anything else without JSON failed.
@@ -90,6 +92,13 @@ def main() -> int:
     print(f"{name}: {wall:.0f} s, {json.dumps(summary)}", flush=True)
     if proc.returncode not in (0, 2):
       failed.append(name)
+  total = time.perf_counter() - start_time
+  # Each job's wall time, for #10's "make bench in under 15 minutes".
+  with open(os.path.join(args.out, "run_all.json"), "w") as f:
+    json.dump({"benchmark": "run_all", "total_s": round(total, 1), "wall_s": walls, "failed": failed,
+               "only": args.only, "quick": args.quick, "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+               "load_average_after": os.getloadavg()}, f, indent=1)
+  print(f"run_all: {total / 60:.1f} min", flush=True)
   return 1 if failed else 0
 
 
