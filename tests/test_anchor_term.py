@@ -2,12 +2,11 @@
 tiled out equals the head run on the tokens with the shift added to each.
 
 - `tile_out` against a NumPy map built row by row from its row classes.
-- `DPTHead(feats, anchor_embedding, anchor_term_after_prefix=True)` against the same head's parameters run
-  unconditioned on `feats[i] + anchor_proj_i(embedding)`, at grids of both
+- `DPTHead(feats, anchor_embedding)` with A anchors at once (`[A, B, E]`)
+  against the same head's parameters run unconditioned on
+  `feats[i] + anchor_proj_i(embedding[a])` for each anchor, at grids of both
   parities, below, at and above the small grid's size.
 """
-
-import functools
 
 import flax
 import jax
@@ -73,16 +72,16 @@ def test_head_equals_the_shift_added_to_every_token(head_and_params, grid):
   head, params = head_and_params
   rng = np.random.default_rng(sum(grid))
   feats = [jnp.asarray(rng.normal(size=(2, *grid, D)), jnp.float32) for _ in range(4)]
-  embedding = jnp.asarray(rng.normal(size=(2, E)), jnp.float32)
-  got = jax.jit(functools.partial(head.apply, anchor_term_after_prefix=True))(
-      {"params": params}, feats, embedding)
+  embedding = jnp.asarray(rng.normal(size=(3, 2, E)), jnp.float32)  # 3 anchors, 2 images
+  got = jax.jit(head.apply)({"params": params}, feats, embedding)
+  assert got["depth"].shape == (3, 2, grid[0] * PATCH, grid[1] * PATCH)
 
   proj = [params[f"anchor_proj_{i}"] for i in range(4)]
-  shifted = [f + (embedding @ p["kernel"] + p["bias"])[:, None, None, :] for f, p in zip(feats, proj)]
   unconditioned = {k: v for k, v in params.items() if not k.startswith("anchor_proj_")}
-  want = jax.jit(head.apply)({"params": unconditioned}, shifted)
-  assert got["depth"].shape == (2, grid[0] * PATCH, grid[1] * PATCH)
-  for key in ("depth", "mask"):
-    scale = float(np.abs(want[key]).max())
-    np.testing.assert_allclose(np.asarray(got[key]), np.asarray(want[key]), atol=2e-5 * scale,
-                               rtol=0, err_msg=key)
+  for a in range(3):
+    shifted = [f + (embedding[a] @ p["kernel"] + p["bias"])[:, None, None, :] for f, p in zip(feats, proj)]
+    want = jax.jit(head.apply)({"params": unconditioned}, shifted)
+    for key in ("depth", "mask"):
+      scale = float(np.abs(want[key]).max())
+      np.testing.assert_allclose(np.asarray(got[key][a]), np.asarray(want[key]), atol=2e-5 * scale,
+                                 rtol=0, err_msg=f"{key}, anchor {a}")

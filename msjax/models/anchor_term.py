@@ -7,8 +7,10 @@ transposed convolutions. That prefix P is affine, so
 
     P(x + s) = P(x) + (P(s) - P(0)).
 
-P(x) does not depend on the anchor: `MetricSolver.multi_anchor`'s vmap over
-the pool computes it once instead of once per anchor (P(0) too). P(s) - P(0)
+P(x) does not depend on the anchor: a head given every anchor of the pool at
+once (`DPTHead` with an `[A, B, E]` embedding, as `MetricSolver.multi_anchor`
+and `auto_heads` call it) computes it once instead of once per anchor (P(0)
+too), and runs the rest of the head on the A B maps as one batch. P(s) - P(0)
 is P's linear part applied to a map that is the same at every token, so it
 repeats across the map, with the resize factor as its period, except within a
 few pixels of the edges, where the convolutions read their zero padding. It is

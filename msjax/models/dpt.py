@@ -140,14 +140,14 @@ class Scratch(nn.Module):
 class DPTHead(nn.Module):
   """Four encoder features -> depth logit (and mask logit) at 14x the grid.
 
-  `__call__(feats, anchor_embedding=None, anchor_term_after_prefix=False)`:
-  `feats` four `[B, h, w, D]`, `anchor_embedding` `[B, E]` or None (an
+  `__call__(feats, anchor_embedding=None)`: `feats` four `[B, h, w, D]`,
+  `anchor_embedding` `[B, E]`, `[A, B, E]` (A anchors at once) or None (an
   unconditioned DAv2 head). Returns dict(depth=[B, 14h, 14w] logit, and
-  mask=[B, 14h, 14w] logit if `with_mask`).
-  `anchor_term_after_prefix`: add the anchor's term to the maps after the
-  layers before the first ReLU instead of to the tokens, the same values up
-  to rounding (msjax/models/anchor_term.py), for a caller that vmaps the head
-  over anchors: the image's part is then computed once for them all.
+  mask=[B, 14h, 14w] logit if `with_mask`), `[A, B, 14h, 14w]` for A anchors.
+  For A anchors the anchor's term is added to the maps after the layers
+  before the first ReLU instead of to the tokens, the same values up to
+  rounding (msjax/models/anchor_term.py): the image's part is computed once,
+  and the rest runs on the A B maps as one batch.
   Activations are left to the model: DAv2 relative uses ReLU, metric sigmoid.
   """
   features: int
@@ -157,7 +157,7 @@ class DPTHead(nn.Module):
   hidden_features: int = HIDDEN_FEATURES  # DAv2's 32; fewer make a small model's full-resolution tail cheaper
 
   @nn.compact
-  def __call__(self, feats, anchor_embedding=None, anchor_term_after_prefix=False):
+  def __call__(self, feats, anchor_embedding=None):
     _, h, w, d = feats[0].shape
     c = self.out_channels
     projects = [conv1x1(c[i], f"projects_{i}", self.dtype) for i in range(4)]
@@ -173,15 +173,17 @@ class DPTHead(nn.Module):
       # Zero-initialized: a head loaded from DAv2 starts unconditioned.
       shifts = [nn.Dense(d, kernel_init=nn.initializers.zeros, dtype=self.dtype,
                          name=f"anchor_proj_{i}")(anchor_embedding) for i in range(4)]
-      if anchor_term_after_prefix:  # the same maps, the image's part free of the anchor
+      if anchor_embedding.ndim == 3:  # the same maps, the image's part free of the anchor
         maps = prefix(feats)
-        terms = anchor_term.anchor_terms(prefix, shifts, (h, w), [m.shape[1:3] for m in maps],
-                                         REPETITIONS)
-        maps = [m + t.astype(m.dtype) for m, t in zip(maps, terms)]
+        terms = anchor_term.anchor_terms(prefix, [s.reshape(-1, d) for s in shifts], (h, w),
+                                         [m.shape[1:3] for m in maps], REPETITIONS)  # [A B, ...]
+        maps = [(m + t.reshape(-1, *m.shape).astype(m.dtype)).reshape(t.shape) for m, t in zip(maps, terms)]
       else:
         maps = prefix([x + s[:, None, None, :] for x, s in zip(feats, shifts)])
     mask = [conv.ConvWeights(1, (1, 1), name="mask_conv")(self.hidden_features)] if self.with_mask else []
     logits = scratch(maps, (h * PATCH, w * PATCH), mask)
+    if anchor_embedding is not None:  # [A B, ...] -> [A, B, ...] for A anchors
+      logits = logits.reshape(*anchor_embedding.shape[:-1], *logits.shape[1:])
     out = {"depth": logits[..., 0]}
     if self.with_mask:
       out["mask"] = logits[..., 1]

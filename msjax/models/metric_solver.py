@@ -54,37 +54,32 @@ class MetricSolver(nn.Module):
   def _embedding(self, anchor_idx):
     return self.anchor_embedding(anchor_idx).astype(self.dtype)  # [B, E]
 
-  # `every_anchor`: the call runs under `_every_anchor`'s vmap, where each
-  # head computes its image's part once for all anchors (DPTHead's
-  # `anchor_term_after_prefix`); one anchor is cheaper the other way.
+  # `anchor_idx` `[A, B]`: A anchors at once, each head's image part computed
+  # once for them all (DPTHead); outputs `[A, B, H, W]`.
 
-  def near_outputs(self, feats, anchor_idx, every_anchor=False):
+  def near_outputs(self, feats, anchor_idx):
     """The near head for one anchor index per example `[B]`: near, mask_logit `[B, H, W]`."""
-    near = self.near_head(feats, self._embedding(anchor_idx), anchor_term_after_prefix=every_anchor)
+    near = self.near_head(feats, self._embedding(anchor_idx))
     return {"near": nn.sigmoid(near["depth"].astype(jnp.float32)),
             "mask_logit": near["mask"].astype(jnp.float32)}
 
-  def far_output(self, feats, anchor_idx, every_anchor=False):
+  def far_output(self, feats, anchor_idx):
     """The far head for one anchor index per example `[B]`: far `[B, H, W]`."""
-    far = self.far_head(feats, self._embedding(anchor_idx), anchor_term_after_prefix=every_anchor)
+    far = self.far_head(feats, self._embedding(anchor_idx))
     return nn.sigmoid(far["depth"].astype(jnp.float32))
 
-  def heads(self, feats, anchor_idx, every_anchor=False):
+  def heads(self, feats, anchor_idx):
     """Both heads on encoder features for one anchor index per example `[B]`."""
-    return dict(self.near_outputs(feats, anchor_idx, every_anchor),
-                far=self.far_output(feats, anchor_idx, every_anchor))
+    return dict(self.near_outputs(feats, anchor_idx), far=self.far_output(feats, anchor_idx))
 
   def __call__(self, images, anchor_idx):
     return self.heads(self.pretrained(images), jnp.asarray(anchor_idx, jnp.int32))
 
   def _every_anchor(self, method, feats, batch):
-    """`method(feats, anchor_idx, every_anchor=True)` for each anchor of the pool,
-    vmapped: outputs `[B, A, ...]`."""
+    """`method(feats, anchor_idx)` for every anchor of the pool at once: outputs `[B, A, ...]`."""
     num = len(self.anchors)
     idx = jnp.broadcast_to(jnp.arange(num, dtype=jnp.int32)[:, None], (num, batch))  # [A, B]
-    return nn.vmap(lambda mdl, f, i: method(mdl, f, i, every_anchor=True),
-                   variable_axes={"params": None}, split_rngs={"params": False},
-                   in_axes=(None, 0), out_axes=1)(self, feats, idx)
+    return {key: jnp.moveaxis(value, 0, 1) for key, value in method(self, feats, idx).items()}
 
   def multi_anchor(self, images):
     feats = self.pretrained(images)
