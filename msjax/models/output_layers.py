@@ -31,7 +31,7 @@ so a conv with kernel `[3, 1, C, 3 D]` (K's column taps stacked as output
 channels) runs on the w input columns, and one resampling of 6 taps (2
 interpolation taps for each of the 3 column taps, `conv_column_taps`)
 upsamples and sums. That is w / W of the conv's FLOPs: 0.5 and 0.57 at
-the two stages of a DPT head, 3.7 of a ViT-S head's 20.4 GFLOP at 518x518.
+the two stages of a DPT head, 3.8 of a ViT-S head's 22 GFLOP at 518x518.
 The backward recomputes and differentiates the upsample-then-conv form: its
 3x3 kernel gradient has msjax's CPU kernel, the [3, 1] conv's does not (kw
 C_in is not a multiple of 6), and autodiff of the conv-first form was
