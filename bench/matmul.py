@@ -8,7 +8,7 @@ alternate, medians of `--runs`; prints one JSON object with GFLOP/s.
 
 Each side is first called once at `--probe-side`. One whose probe says a
 call at `--side` would take over `--slow-s` seconds is timed at the probe's
-side instead (`side_per_side`): on a CPU without bfloat16 instructions
+side instead (`side_per_side`), after the others: on a CPU without bfloat16 instructions
 (AVX2 only, as the AMD EPYC 7002 this ran on on 2026-12-18) PyTorch's
 bfloat16 matmul ran at 0.3-0.7 GFLOP/s, about a minute a call at 2048; one
 such call was over a minute of `make bench`'s 15, and eight had been most
@@ -71,14 +71,18 @@ def main():
       estimate = (time.perf_counter() - tic) * (n / args.probe_side) ** 3
       side_of[name] = args.probe_side if estimate > args.slow_s else n
     calls = {name: call_at(name, side_of[name]) for name in names}
-    for call in calls.values():
-      call()
     times = {name: [] for name in calls}
-    for _ in range(args.runs):
-      for name, call in calls.items():
-        tic = time.perf_counter()
-        call()
-        times[name].append(time.perf_counter() - tic)
+    # The sides at --side alternate; those at the probe's side run after them:
+    # interleaved, PyTorch's slow bfloat16 calls took the float32 sides from
+    # 0.13-0.14 s to 0.17-0.28 s a call (its threads stay busy after a call).
+    for group in ([name for name in names if side_of[name] == n], [name for name in names if side_of[name] != n]):
+      for name in group:
+        calls[name]()
+      for _ in range(args.runs):
+        for name in group:
+          tic = time.perf_counter()
+          calls[name]()
+          times[name].append(time.perf_counter() - tic)
     runs = {name: len(samples) for name, samples in times.items()}
   gflops = {name: 2 * side_of[name] ** 3 / statistics.median(t) / 1e9 for name, t in times.items()}
   # How far each rounds: the largest difference from a float64 product, over its largest entry.

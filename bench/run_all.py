@@ -16,7 +16,8 @@ PyTorch side's per-op profile (bench/torch_profile.py), the data pipeline (bench
 measured" without one). Not here, as it takes ~16 minutes of fresh
 processes: the allocator comparison (bench/allocator.py).
 `--quick` lowers the run counts (a smoke test, not numbers to publish).
-`run_all.json` in `--out` holds each job's wall time and the total.
+`run_all.json` in `--out` holds each job's wall time and the total
+(`run_all_only_<jobs>.json` for an `--only` run).
 """
 
 from __future__ import annotations
@@ -94,7 +95,8 @@ def main() -> int:
       failed.append(name)
   total = time.perf_counter() - start_time
   # Each job's wall time, for #10's "make bench in under 15 minutes".
-  with open(os.path.join(args.out, "run_all.json"), "w") as f:
+  summary = "run_all.json" if not args.only else f"run_all_only_{args.only.replace(',', '_')}.json"
+  with open(os.path.join(args.out, summary), "w") as f:
     json.dump({"benchmark": "run_all", "total_s": round(total, 1), "wall_s": walls, "failed": failed,
                "only": args.only, "quick": args.quick, "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
                "load_average_after": os.getloadavg()}, f, indent=1)
