@@ -120,6 +120,21 @@ def test_band_windows_cover_each_row_once():
       assert 0 <= w.starts[k] and w.starts[k] + w.interpolation.shape[-1] <= in_rows
 
 
+def test_row_taps_rebuild_the_windows():
+  """The forward's 2 taps a row (indices, weights) add up to the dense windows the backward uses."""
+  _, windows = output_layers.plan(37, (Stage((74, 74), False), Stage((518, 518), True)), row_bytes=518 * 32 * 4)
+  for w in windows:
+    indices, weights = output_layers.row_taps(w.interpolation)
+    assert indices.shape == weights.shape == w.interpolation.shape[:2] + (2,)
+    rebuilt = np.zeros_like(w.interpolation)
+    bands, rows = np.meshgrid(np.arange(indices.shape[0]), np.arange(indices.shape[1]), indexing="ij")
+    for t in range(2):
+      np.add.at(rebuilt, (bands, rows, indices[..., t]), weights[..., t])
+    np.testing.assert_array_equal(rebuilt, w.interpolation)
+  with pytest.raises(ValueError, match="more than 2 taps"):
+    output_layers.row_taps(np.ones((1, 2, 3), np.float32))
+
+
 def test_bfloat16_follows_float32():
   rng = np.random.default_rng(2)
   shape, stages, channels, n = CASES[0]

@@ -63,6 +63,8 @@ BAND_BYTES = 4 * 1024 * 1024
 # upsamples its columns; False: upsample, then the 3x3 conv (for A/Bs,
 # bench/ab_setting.py; read when a function is traced).
 CONV_BEFORE_COLUMN_UPSAMPLE = True
+# The forward's row interpolation by its 2 taps a row (`row_taps`); False: the matmul.
+ROW_TAPS = True
 
 
 _UNROLLED = [False]
@@ -155,14 +157,39 @@ def _conv_then_upsample_columns(x_rows, kernel, taps):
   return layers.resample_axis(y, 2, *taps)
 
 
+def row_taps(interpolation: np.ndarray):
+  """Dense row windows `[..., r, span]`, at most 2 taps a row, as indices and
+  weights `[..., r, 2]` (a row with fewer has zero weights)."""
+  nonzero = interpolation != 0
+  if nonzero.sum(-1).max() > 2:
+    raise ValueError(f"row_taps: a row of the {interpolation.shape} windows has more than 2 taps")
+  indices = np.argsort(~nonzero, axis=-1, kind="stable")[..., :2]  # the nonzero columns first
+  return indices.astype(np.int32), np.take_along_axis(interpolation, indices, -1).astype(np.float32)
+
+
+def _interpolate_rows(x_rows, rows):
+  """`[B, span, w, C]` -> `[B, r, w, C]` by a band's rows of the interpolation:
+  the dense `[r, span]` matrix, or its taps (indices, weights `[r, 2]`,
+  `row_taps`): two row reads per output row, the forward's way (2.3-3.8x
+  faster than the matmul over a head's bands, batch 1 and 8; its gradient
+  would be a scatter, so the backward keeps the matmul)."""
+  if isinstance(rows, tuple):
+    indices, weights = rows
+    weights = weights.astype(x_rows.dtype)
+    return sum(jnp.take(x_rows, indices[:, t], axis=1, mode="clip") * weights[None, :, t, None, None]
+               for t in range(indices.shape[-1]))
+  return jnp.einsum("rs,bswc->brwc", rows.astype(x_rows.dtype), x_rows)
+
+
 def _band(x_rows, interpolations, weights, stages, column_taps, conv_first):
   """One band: the input's rows `[B, span, w, C]` -> `[B, rows, W, n]`.
+  `interpolations[k]`: stage k's rows of the interpolation (`_interpolate_rows`).
   `conv_first[k]`: stage k convolves before its column upsample, with
   `column_taps[k]` from `conv_column_taps` (else layers.linear_taps)."""
   *convs, (out_kernel, out_bias) = weights
   for stage, interpolation, (kernel, bias), taps, first in zip(stages, interpolations, convs, column_taps,
                                                                 conv_first):
-    x_rows = jnp.einsum("rs,bswc->brwc", interpolation.astype(x_rows.dtype), x_rows)  # [B, rows + 2, w, C]
+    x_rows = _interpolate_rows(x_rows, interpolation)  # [B, rows + 2, w, C]
     if first:
       x_rows = _conv_then_upsample_columns(x_rows, kernel, taps)
     else:
@@ -191,6 +218,8 @@ def output_layers(x, stages: Sequence[Stage], convs, outputs, band_bytes: int | 
   forward_taps = [conv_column_taps(widths[k], widths[k + 1], convs[k][0].shape[1]) if first else taps
                   for k, (first, taps) in enumerate(zip(conv_first, column_taps))]
   interpolations = tuple(jnp.asarray(w.interpolation) for w in windows)
+  forward_rows = tuple(tuple(map(jnp.asarray, row_taps(w.interpolation))) if ROW_TAPS else jnp.asarray(w.interpolation)
+                       for w in windows)
   starts, span = jnp.asarray(windows[0].starts), windows[0].interpolation.shape[-1]
   rows_of = lambda a, start: lax.dynamic_slice_in_dim(a, start, span, axis=1)
   band = lambda x_rows, interpolation_k, weights: _band(x_rows, interpolation_k, weights, stages, column_taps,
@@ -202,10 +231,10 @@ def output_layers(x, stages: Sequence[Stage], convs, outputs, band_bytes: int | 
   def banded(x, weights):
     one = lambda k: forward_band(rows_of(x, k[0]), k[1], weights)
     if _UNROLLED[0]:
-      per_band = jnp.stack([one(jax.tree.map(lambda a: a[i], (starts, interpolations)))
+      per_band = jnp.stack([one(jax.tree.map(lambda a: a[i], (starts, forward_rows)))
                             for i in range(len(windows[0].starts))])
     else:
-      per_band = lax.map(one, (starts, interpolations))
+      per_band = lax.map(one, (starts, forward_rows))
     per_band = jnp.moveaxis(per_band, 0, 1)  # [B, bands, rows, W, n]
     return per_band.reshape(b, -1, out_w, n)[:, :out_h]
 
