@@ -17,13 +17,14 @@ the next, so at most one band's tensors are live, and inference holds no
 more either. The recomputation sits in a loop body, where XLA's scheduler
 cannot move it into the forward (msjax/models/recompute.py).
 
-A band's row interpolation is a matmul with its rows of the `[H, h]`
-interpolation matrix, whose zero rows above and below the image are the
-next conv's zero padding; its column interpolation is layers.resample_axis.
+A band's row interpolation is its rows of the `[H, h]` interpolation
+matrix, whose zero rows above and below the image are the next conv's zero
+padding: in the forward as their two taps a row (`row_taps`), in the
+backward as a matmul. Its column interpolation is layers.resample_axis.
 
 The forward upsamples a band's columns after the conv, not before: the
 conv's column taps j and its channel mixing commute with the (linear,
-per-channel) column interpolation U,
+per-channel) column interpolation `up`,
 
   out[:, q] = sum_j up(x)[:, q + j - 1] K[:, j] = sum_j up(x K[:, j])[:, q + j - 1],
 
