@@ -72,8 +72,10 @@ def _cubic_taps(in_size, out_size, align_corners, scale_factor):
   return indices, weights
 
 
-def _gather_sum(x, axis: int, indices: np.ndarray, weights: np.ndarray):
-  """out[..., j, ...] = sum_t weights[j, t] * x[..., indices[j, t], ...]."""
+def gather_sum(x, axis: int, indices, weights):
+  """out[..., j, ...] = sum_t weights[j, t] * x[..., indices[j, t], ...]; the
+  taps `[out, T]` are NumPy constants or traced arrays (a band's rows,
+  msjax/models/output_layers.py)."""
   shape = [1] * x.ndim
   shape[axis] = weights.shape[0]
   out = 0
@@ -110,13 +112,13 @@ def resample_axis(x, axis: int, indices: np.ndarray, weights: np.ndarray):
 
   @jax.custom_vjp
   def resample(x):
-    return _gather_sum(x, axis, indices, weights)
+    return gather_sum(x, axis, indices, weights)
 
   def resample_fwd(x):
     return resample(x), None
 
   def resample_bwd(_, grad):
-    return (_gather_sum(grad, axis, t_indices, t_weights),)
+    return (gather_sum(grad, axis, t_indices, t_weights),)
 
   resample.defvjp(resample_fwd, resample_bwd)
   return resample(x)

@@ -175,10 +175,7 @@ def _interpolate_rows(x_rows, rows):
   faster than the matmul over a head's bands, batch 1 and 8; its gradient
   would be a scatter, so the backward keeps the matmul)."""
   if isinstance(rows, tuple):
-    indices, weights = rows
-    weights = weights.astype(x_rows.dtype)
-    return sum(jnp.take(x_rows, indices[:, t], axis=1, mode="clip") * weights[None, :, t, None, None]
-               for t in range(indices.shape[-1]))
+    return layers.gather_sum(x_rows, 1, *rows)
   return jnp.einsum("rs,bswc->brwc", rows.astype(x_rows.dtype), x_rows)
 
 
