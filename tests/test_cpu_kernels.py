@@ -1,8 +1,9 @@
 """msjax's CPU kernels (msjax/kernels: the attention forward and backward, the
-conv forward and kernel gradient): values against NumPy, the model's use of them against
+conv forward, direct and Winograd, and kernel gradient): values against NumPy, the model's use of them against
 XLA's ops, sharded jits, and the fallback where they cannot be built."""
 
 import os
+import re
 import subprocess
 import sys
 import warnings
@@ -344,11 +345,65 @@ def test_conv_forward_matches_numpy(shape, kernel_hw, padding, out_channels):
   x = rng.normal(size=shape).astype(np.float32)
   kernel = rng.normal(size=(*kernel_hw, shape[-1], out_channels)).astype(np.float32)
   assert cpu_conv.forward_supported(x, kernel, padding)
-  got = jax.jit(lambda x, k: cpu_conv.forward(x, k, padding))(x, kernel)
+  got = jax.jit(lambda x, k: cpu_conv.forward(x, k, padding, tile=0))(x, kernel)
   want = numpy_conv(x, kernel, padding)
   assert got.shape == want.shape
   # Sums of up to 1800 products of N(0, 1) values: float32's rounding.
   np.testing.assert_allclose(got, want, rtol=0, atol=1e-5 * max(1.0, np.abs(want).max()))
+
+
+def forward_targets(compiled_text: str) -> list[str]:
+  """The conv forward kernels a compiled program calls, in order."""
+  return re.findall(r'custom_call_target="(msjax_conv_(?:forward|winograd))"', compiled_text)
+
+
+@needs_kernels
+@pytest.mark.parametrize("tile", [2, 4])
+@pytest.mark.parametrize("shape, padding, out_channels", [
+    ((1, 5, 7, 8), ((1, 1), (1, 1)), 16),      # smaller than one 4x4 tile's rows, ragged columns
+    ((2, 9, 12, 32), ((1, 1), (1, 1)), 32),    # the output convs' channels
+    ((2, 70, 19, 48), ((1, 1), (1, 1)), 64),   # layer1_rn's channels, many tile rows
+    ((1, 10, 12, 16), ((0, 2), (2, 0)), 32),   # uneven padding
+    ((1, 12, 9, 16), ((2, 2), (2, 2)), 16),    # an input gradient's padding (kh - 1)
+    ((2, 3, 4, 5, 8), ((1, 0), (0, 1)), 16),   # two leading axes, one-sided padding
+    ((1, 6, 57, 200), ((1, 1), (1, 1)), 16),   # 15 tiles of 4 a row: more than one chunk
+])
+def test_conv_winograd_matches_numpy(shape, padding, out_channels, tile):
+  rng = np.random.default_rng(sum(shape) + tile)
+  x = rng.normal(size=shape).astype(np.float32)
+  kernel = rng.normal(size=(3, 3, shape[-1], out_channels)).astype(np.float32)
+  assert cpu_conv.winograd_supported(x, kernel, padding)
+  compiled = jax.jit(lambda x, k: cpu_conv.forward(x, k, padding, tile=tile)).lower(x, kernel).compile()
+  assert forward_targets(compiled.as_text()) == ["msjax_conv_winograd"]
+  got = compiled(x, kernel)
+  want = numpy_conv(x, kernel, padding)
+  assert got.shape == want.shape
+  # The transforms' rounding: at most 4e-7 (m = 2) and 8e-6 (m = 4) of the
+  # largest value in these cases, against 1e-6 for the direct kernel.
+  bound = {2: 2e-6, 4: 2e-5}[tile]
+  np.testing.assert_allclose(got, want, rtol=0, atol=bound * np.abs(want).max())
+
+
+@needs_kernels
+def test_winograd_tile_by_width_and_channels(monkeypatch):
+  padding = ((1, 1), (1, 1))
+  tile = lambda h, w, c, d=64, k=3: cpu_conv.winograd_tile(
+      jnp.zeros((1, h, w, c), jnp.float32), jnp.zeros((k, k, c, d), jnp.float32), padding)
+  assert tile(148, 148, 64) == 4 and tile(74, 74, 64) == 4 and tile(5, 64, 64) == 4
+  assert tile(37, 37, 64) == 2 and tile(19, 19, 64) == 2 and tile(80, 63, 64) == 2  # narrower than WINOGRAD_WIDE
+  assert tile(19, 19, 384) == 0  # more channels than WINOGRAD_MAX_CHANNELS: the direct kernel
+  assert tile(148, 148, 12) == 0 and tile(148, 148, 64, k=1) == 0 and tile(148, 148, 64, d=8) == 0
+  monkeypatch.setattr(cpu_conv, "WINOGRAD", False)
+  assert tile(148, 148, 64) == 0
+
+
+@needs_kernels
+def test_conv_winograd_rejects_what_it_cannot_run():
+  x, padding = jnp.ones((1, 8, 8, 12), jnp.float32), ((1, 1), (1, 1))
+  with pytest.raises(ValueError, match="no Winograd form with 4x4 tiles .* C_in a multiple of 8"):
+    cpu_conv.forward(x, jnp.ones((3, 3, 12, 16), jnp.float32), padding, tile=4)
+  with pytest.raises(ValueError, match="no Winograd form with 3x3 tiles"):
+    cpu_conv.forward(x[..., :8], jnp.ones((3, 3, 8, 16), jnp.float32), padding, tile=3)
 
 
 @needs_kernels
@@ -356,17 +411,20 @@ def test_conv_forward_under_vmap_with_a_shared_or_a_batched_kernel():
   """A vmap over images passes the kernel once; a vmap over kernels runs
   one call per kernel (lax.map)."""
   rng = np.random.default_rng(4)
-  x = rng.normal(size=(3, 2, 7, 8, 4)).astype(np.float32)
-  kernels = rng.normal(size=(3, 3, 3, 4, 16)).astype(np.float32)
   padding = ((1, 1), (1, 1))
-  conv_ = lambda x, k: cpu_conv.forward(x, k, padding)
-  over_images = jax.jit(jax.vmap(conv_, in_axes=(0, None)))
-  text = over_images.lower(x, kernels[0]).compile().as_text()
-  assert text.count('custom_call_target="msjax_conv_forward"') == 1 and "while" not in text
-  np.testing.assert_allclose(over_images(x, kernels[0]), numpy_conv(x, kernels[0], padding), rtol=0, atol=1e-4)
-  over_both = jax.jit(jax.vmap(conv_))(x, kernels)
-  for n in range(3):
-    np.testing.assert_allclose(over_both[n], numpy_conv(x[n], kernels[n], padding), rtol=0, atol=1e-4)
+  # 4 input channels: the direct kernel; 8: the Winograd one, whose kernel
+  # transform is batched with the kernels.
+  for channels, target in ((4, "msjax_conv_forward"), (8, "msjax_conv_winograd")):
+    x = rng.normal(size=(3, 2, 7, 8, channels)).astype(np.float32)
+    kernels = rng.normal(size=(3, 3, 3, channels, 16)).astype(np.float32)
+    conv_ = lambda x, k: cpu_conv.forward(x, k, padding)
+    over_images = jax.jit(jax.vmap(conv_, in_axes=(0, None)))
+    text = over_images.lower(x, kernels[0]).compile().as_text()
+    assert forward_targets(text) == [target] and "while" not in text
+    np.testing.assert_allclose(over_images(x, kernels[0]), numpy_conv(x, kernels[0], padding), rtol=0, atol=1e-4)
+    over_both = jax.jit(jax.vmap(conv_))(x, kernels)
+    for n in range(3):
+      np.testing.assert_allclose(over_both[n], numpy_conv(x[n], kernels[n], padding), rtol=0, atol=1e-4)
 
 
 @needs_kernels
@@ -423,8 +481,10 @@ def test_model_conv_runs_the_forward_kernel_in_its_forward_and_input_gradient(mo
   for forward in (True, False):
     monkeypatch.setattr(cpu_conv, "FORWARD", forward)
     compiled = _compiled(value_and_vjp, x, kernel)
-    # The forward, and the input gradient (the output gradient convolved with the flipped kernel).
-    assert compiled.as_text().count('custom_call_target="msjax_conv_forward"') == (2 if forward else 0)
+    # The forward, and the input gradient (the output gradient convolved with
+    # the flipped kernel): 16 and 32 input channels, 20 columns: Winograd
+    # with 2x2 tiles.
+    assert forward_targets(compiled.as_text()) == (["msjax_conv_winograd"] * 2 if forward else [])
     for got, expected in zip(compiled(x, kernel), want):
       np.testing.assert_allclose(got, expected, rtol=0, atol=1e-4 * float(jnp.abs(expected).max()))
 
@@ -441,7 +501,7 @@ grad = jax.jit(jax.grad(lambda x, k: jnp.sum(conv.conv2d(x, k, ((1, 1), (1, 1)))
 sharded = jax.device_put(x, NamedSharding(mesh, P("data")))
 text = grad.lower(sharded, kernel).compile().as_text()
 diff = max(float(jnp.abs(a - b).max()) for a, b in zip(grad(sharded, kernel), grad(x, kernel)))
-print(text.count('custom_call_target="msjax_conv_kernel_gradient"'), text.count('custom_call_target="msjax_conv_forward"'),
+print(text.count('custom_call_target="msjax_conv_kernel_gradient"'), text.count('custom_call_target="msjax_conv_winograd"'),
       "all-gather" in text, "all-reduce" in text, diff)
 """
 
@@ -466,12 +526,14 @@ def test_kernel_gradients_are_bit_exact_from_call_to_call():
   dy = rng.normal(size=(2, 64, 40, 16)).astype(np.float32)
   conv_gradient = jax.jit(lambda x, dy: cpu_conv.kernel_gradient(x, dy, (3, 3, 32, 16), ((1, 1), (1, 1))))
   kernel = rng.normal(size=(3, 3, 32, 16)).astype(np.float32)
-  conv_forward = jax.jit(lambda x, k: cpu_conv.forward(x, k, ((1, 1), (1, 1))))
+  conv_forward = jax.jit(lambda x, k: cpu_conv.forward(x, k, ((1, 1), (1, 1)), tile=0))
+  conv_winograd = {tile: jax.jit(lambda x, k, t=tile: cpu_conv.forward(x, k, ((1, 1), (1, 1)), tile=t))
+                   for tile in (2, 4)}
   qkv = rng.normal(size=(1, 300, 3 * 16)).astype(np.float32)  # one head: its keys split into groups
   d_out = rng.normal(size=(1, 300, 16)).astype(np.float32)
   out, log_sum_exp = cpu_attention.token_attention_forward(qkv, 1)
   attention_gradient = jax.jit(lambda *a: cpu_attention.token_attention_backward(*a, 1))
-  for gradient, args in ((conv_gradient, (x, dy)), (conv_forward, (x, kernel)),
-                         (attention_gradient, (qkv, out, log_sum_exp, d_out))):
+  for gradient, args in ((conv_gradient, (x, dy)), (conv_forward, (x, kernel)), (conv_winograd[2], (x, kernel)),
+                         (conv_winograd[4], (x, kernel)), (attention_gradient, (qkv, out, log_sum_exp, d_out))):
     first = np.asarray(gradient(*args)).tobytes()
     assert all(np.asarray(gradient(*args)).tobytes() == first for _ in range(8))

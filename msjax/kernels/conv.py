@@ -1,9 +1,12 @@
-"""The JAX side of `conv_forward_cpu.cc` and `conv_kernel_gradient_cpu.cc`:
-a stride-1 conv and its kernel gradient on CPU.
+"""The JAX side of `conv_forward_cpu.cc`, `conv_winograd_cpu.cc` and
+`conv_kernel_gradient_cpu.cc`: a stride-1 conv and its kernel gradient on CPU.
 
 `forward(x, kernel, padding)` takes x `[..., H, W, C_in]` and the kernel
 `[kh, kw, C_in, C_out]` (float32) and returns `[..., Ho, Wo, C_out]`, what
-`lax.conv_general_dilated` returns with that explicit padding.
+`lax.conv_general_dilated` returns with that explicit padding. A 3x3 conv
+runs by Winograd's F(m x m, 3 x 3) where `winograd_tile` says (4x or 2.25x
+fewer multiplies; float32 rounding ~10x the direct conv's at m = 4, ~4e-6
+of the output's largest value), any other the direct kernel.
 
 `kernel_gradient(x, dy, kernel_shape, padding)` takes x `[..., H, W, C_in]`
 and the output gradient dy `[..., Ho, Wo, C_out]` (float32) and returns dK
@@ -30,6 +33,17 @@ from msjax.kernels.batched import batched
 
 ENABLED = True  # read when a program is traced: False keeps XLA's ops for both (an A/B in one process)
 FORWARD = True  # the same for the forward kernel alone
+WINOGRAD = True  # the same for the Winograd form of 3x3 convs (False: the direct forward kernel)
+WINOGRAD_MAX_CHANNELS = 128  # more input channels keep the direct kernel
+WINOGRAD_WIDE = 64  # outputs at least this wide take 4x4 output tiles, narrower ones 2x2
+
+# G of F(m x m, 3 x 3), the kernel's transform U = G K G^T (its B^T and A^T
+# are in conv_winograd_cpu.cc), on the same points.
+_WINOGRAD_G = {
+    2: np.array([[1, 0, 0], [1 / 2, 1 / 2, 1 / 2], [1 / 2, -1 / 2, 1 / 2], [0, 0, 1]]),
+    4: np.array([[1 / 4, 0, 0], [-1 / 6, -1 / 6, -1 / 6], [-1 / 6, 1 / 6, -1 / 6],
+                 [1 / 24, 1 / 12, 1 / 6], [1 / 24, -1 / 12, 1 / 6], [0, 0, 1]]),
+}
 
 
 def _runs(x, kernel_shape: Sequence[int], padding) -> bool:
@@ -44,6 +58,40 @@ def forward_supported(x, kernel, padding) -> bool:
   return ENABLED and FORWARD and kernel.dtype == jnp.float32 and _runs(x, kernel.shape, padding)
 
 
+def winograd_supported(x, kernel, padding) -> bool:
+  """Whether the Winograd kernel can run: where the forward kernel runs, for
+  a 3x3 kernel with C_in a multiple of 8."""
+  return kernel.shape[:2] == (3, 3) and kernel.shape[2] % 8 == 0 and forward_supported(x, kernel, padding)
+
+
+def winograd_tile(x, kernel, padding) -> int:
+  """The output tile m of the Winograd form F(m x m, 3 x 3) that `forward`
+  runs by default, or 0 for the direct kernel: Winograd where it can run,
+  with at most `WINOGRAD_MAX_CHANNELS` input channels; m = 4 for outputs at
+  least `WINOGRAD_WIDE` wide, else 2.
+
+  Measured here (bench/conv_winograd.py, batch 1 and 8), against the direct
+  kernel: m = 4 took 0.3-0.6x its time at the heads' maps of 148x148 and
+  up, m = 2 0.4-0.7x. At 74x74 and below the two tiles were within this
+  VM's noise of each other (calls of 1-10 ms), and the transformed kernel
+  (590 KB for 64 to 64 channels at m = 4, 262 KB at m = 2) is read again for
+  each row of tiles, a few tiles' work where the map is narrow. With 384
+  input channels (layer4_rn, 19x19, 3.5 MB transformed) both were up to
+  2-3x slower at batch 1. In the `auto` program WINOGRAD_WIDE = 32 and 64
+  took the same time (bench/ab_setting.py).
+  """
+  if not (WINOGRAD and kernel.shape[2] <= WINOGRAD_MAX_CHANNELS and winograd_supported(x, kernel, padding)):
+    return 0
+  out_width = x.shape[-2] + sum(padding[1]) - 2
+  return 4 if out_width >= WINOGRAD_WIDE else 2
+
+
+def winograd_kernel(kernel, tile: int):
+  """U = G K G^T `[n, n, C_in, C_out]` (n = tile + 2) of a 3x3 kernel `[3, 3, C_in, C_out]`."""
+  g = jnp.asarray(_WINOGRAD_G[tile], kernel.dtype)
+  return jnp.einsum("ai,ijcd,bj->abcd", g, kernel, g, precision=jax.lax.Precision.HIGHEST)
+
+
 def supported(x, dy, kernel_shape: Sequence[int], padding) -> bool:
   """Whether the kernel gradient runs: float32, kw * C_in a multiple of 6,
   C_out of 16, padding that is not negative, a CPU backend and the library built."""
@@ -51,15 +99,26 @@ def supported(x, dy, kernel_shape: Sequence[int], padding) -> bool:
   return ENABLED and dy.dtype == jnp.float32 and (kw * c_in) % 6 == 0 and _runs(x, kernel_shape, padding)
 
 
-def forward(x, kernel, padding):
+def forward(x, kernel, padding, tile: int | None = None):
   """A stride-1 conv with explicit padding ((top, bottom), (left, right)):
-  x `[..., H, W, C_in]`, kernel `[kh, kw, C_in, C_out]` -> `[..., Ho, Wo, C_out]`."""
+  x `[..., H, W, C_in]`, kernel `[kh, kw, C_in, C_out]` -> `[..., Ho, Wo, C_out]`.
+
+  `tile`: the Winograd kernel with m x m output tiles (2 or 4), or 0 for the
+  direct kernel; None (the default) takes `winograd_tile`'s choice."""
   library.require()
   (top, bottom), (left, right) = ((int(a), int(b)) for a, b in padding)
   kh, kw = kernel.shape[:2]
   out = (x.shape[-3] + top + bottom - kh + 1, x.shape[-2] + left + right - kw + 1)
   if min(out) <= 0:
     raise ValueError(f"conv: x {x.shape} with kernel {kernel.shape} and padding {padding} has no output")
+  tile = winograd_tile(x, kernel, padding) if tile is None else tile
+  if tile:
+    if tile not in _WINOGRAD_G or not winograd_supported(x, kernel, padding):
+      raise ValueError(f"conv: no Winograd form with {tile}x{tile} tiles for x {x.shape}, kernel {kernel.shape}: "
+                       "it takes 2 or 4, a 3x3 float32 kernel, C_in a multiple of 8 and C_out of 16")
+    # The kernel's transform is plain JAX: under a vmap over kernels it is batched with them.
+    return _vmappable_forward(out, kernel.shape[-1], top, left, "msjax_conv_winograd")(
+        x, winograd_kernel(kernel, tile))
   return _vmappable_forward(out, kernel.shape[-1], top, left)(x, kernel)
 
 
@@ -79,14 +138,14 @@ def _ffi(kh, kw, c_in, c_out, top, left, x, dy):
   return call(x, dy, kh=np.int64(kh), kw=np.int64(kw), top=np.int64(top), left=np.int64(left))
 
 
-def _forward_ffi(out, c_out, top, left, x, kernel):
-  call = jax.ffi.ffi_call("msjax_conv_forward", jax.ShapeDtypeStruct((*x.shape[:-3], *out, c_out), jnp.float32))
+def _forward_ffi(out, c_out, top, left, target, x, kernel):
+  call = jax.ffi.ffi_call(target, jax.ShapeDtypeStruct((*x.shape[:-3], *out, c_out), jnp.float32))
   return call(x, kernel, top=np.int64(top), left=np.int64(left))
 
 
 @functools.cache
-def _vmappable_forward(out, c_out, top, left):
-  return batched(functools.partial(_forward_ffi, out, c_out, top, left),
+def _vmappable_forward(out, c_out, top, left, target="msjax_conv_forward"):
+  return batched(functools.partial(_forward_ffi, out, c_out, top, left, target),
                  "... h w c, i j c d -> ... y x d", core_rank=3, shared=(1,))
 
 

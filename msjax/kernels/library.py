@@ -26,11 +26,13 @@ import warnings
 
 import jax
 
-SOURCES = ("attention_cpu.cc", "attention_backward_cpu.cc", "conv_forward_cpu.cc", "conv_kernel_gradient_cpu.cc")
+SOURCES = ("attention_cpu.cc", "attention_backward_cpu.cc", "conv_forward_cpu.cc", "conv_kernel_gradient_cpu.cc",
+           "conv_winograd_cpu.cc")
 HEADERS = ("conv_shape.h", "parallel_for.h", "qkv_shape.h", "simd.h")
 TARGETS = {"msjax_token_attention_forward": "MsjaxTokenAttentionForward",
            "msjax_token_attention_backward": "MsjaxTokenAttentionBackward",
            "msjax_conv_forward": "MsjaxConvForward",
+           "msjax_conv_winograd": "MsjaxConvWinograd",
            "msjax_conv_kernel_gradient": "MsjaxConvKernelGradient"}
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-mavx2", "-mfma")
 _HERE = os.path.dirname(os.path.abspath(__file__))

@@ -1,0 +1,236 @@
+// A stride-1 3x3 convolution by Winograd's minimal filtering, F(m x m, 3 x 3),
+// on x86-64 CPUs (AVX2, FMA), as an XLA FFI custom call: msjax/kernels/conv.py
+// is its JAX side, which also transforms the kernel.
+//
+// x [..., H, W, C] (channels last), the transformed kernel U [n, n, C, D]
+// (n = m + 2; U[a, b] = (G K G^T)[a, b] over each (c, d)) and the conv's zero
+// padding `top` and `left` -> y [..., Ho, Wo, D], the 3x3 conv of x with K:
+//   y[y0, x0, d] = sum_{i, j, c} x_pad[y0 + i, x0 + j, c] K[i, j, c, d].
+//
+// Why: the DPT heads' 3x3 convs ran at ~135-156 GFLOP/s in the direct kernel
+// (conv_forward_cpu.cc), at the float32 matmul peak of this 2-core machine,
+// so only fewer multiplies could make them faster. Each m x m output tile is
+// read from its n x n input tile d as
+//   Y = A^T [sum_c (B^T d_c B) * U_c] A,
+// so the channel sum is n^2 products [tiles, C] x [C, D], one per point of
+// the tile: n^2 / m^2 multiplies per output pixel and channel pair where the
+// direct conv has 9 (4x fewer at m = 4, 2.25x at m = 2). The products run on
+// msjax/kernels/simd.h's register tile; the transforms are adds and a few
+// multiplies, 8 channels at a time.
+//
+// Rounding: the transforms' coefficients (up to 8 in A at m = 4) add float32
+// rounding that the direct conv does not have: at m = 4 the error was ~10x
+// the direct conv's, ~4e-6 of the output's largest value (tests/test_cpu_kernels.py).
+//
+// A work item is one row of output tiles of one image: its n padded input
+// rows are copied once into the worker's scratch, its tiles are transformed
+// and multiplied a chunk at a time (the chunk's transformed tiles stay in
+// L2), and it writes only its own output rows, so the result does not
+// depend on which thread ran what.
+
+#include <algorithm>
+#include <cstdint>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "msjax/kernels/conv_shape.h"
+#include "msjax/kernels/parallel_for.h"
+#include "msjax/kernels/simd.h"
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+using msjax::kLanes;
+using msjax::kTileCols;
+using msjax::kTileRows;
+using msjax::Tile;
+
+// The transforms of F(m x m, 3 x 3): B^T [n, n] for the input tile, A^T [m, n]
+// for the output tile (their G, for the kernel, is in conv.py). m = 4 on the
+// points 0, 1, -1, 2, -2 and infinity, m = 2 on 0, 1, -1 and infinity
+// (Lavin and Gray, "Fast Algorithms for Convolutional Neural Networks", 2016).
+template <int M>
+struct Transforms;
+
+template <>
+struct Transforms<4> {
+  static constexpr int kN = 6;
+  static constexpr float kBt[6][6] = {{4, 0, -5, 0, 1, 0},  {0, -4, -4, 1, 1, 0}, {0, 4, -4, -1, 1, 0},
+                                      {0, -2, -1, 2, 1, 0}, {0, 2, -1, -2, 1, 0}, {0, 4, 0, -5, 0, 1}};
+  static constexpr float kAt[4][6] = {{1, 1, 1, 1, 1, 0}, {0, 1, -1, 2, -2, 0}, {0, 1, 1, 4, 4, 0}, {0, 1, -1, 8, -8, 1}};
+};
+
+template <>
+struct Transforms<2> {
+  static constexpr int kN = 4;
+  static constexpr float kBt[4][4] = {{1, 0, -1, 0}, {0, 1, 1, 0}, {0, -1, 1, 0}, {0, 1, 0, -1}};
+  static constexpr float kAt[2][4] = {{1, 1, 1, 0}, {0, 1, -1, -1}};
+};
+
+// out[i * out_step] = sum_k t[i][k] in[k * in_step], 8 lanes at a time. The
+// coefficients are constants once unrolled, so the zeros and ones cost nothing.
+template <int Rows, int Cols>
+__attribute__((always_inline)) inline void Apply(const float (&t)[Rows][Cols], const __m256* in, int in_step,
+                                                 __m256* out, int out_step) {
+#pragma GCC unroll 8
+  for (int i = 0; i < Rows; ++i) {
+    __m256 acc = _mm256_setzero_ps();
+#pragma GCC unroll 8
+    for (int k = 0; k < Cols; ++k) {
+      const float c = t[i][k];
+      const __m256 v = in[k * in_step];
+      if (c == 1.0f) {
+        acc = _mm256_add_ps(acc, v);
+      } else if (c == -1.0f) {
+        acc = _mm256_sub_ps(acc, v);
+      } else if (c != 0.0f) {
+        acc = _mm256_fmadd_ps(_mm256_set1_ps(c), v, acc);
+      }
+    }
+    out[i * out_step] = acc;
+  }
+}
+
+constexpr int64_t kChunkBytes = 128 * 1024;  // a chunk's transformed tiles, and their products: both in L2
+
+struct Problem : msjax::ConvShape {
+  const float *x, *u;
+  float* y;
+  int64_t m = 0, n = 0;
+  int64_t tiles_wide() const { return (out_width + m - 1) / m; }
+  int64_t tiles_high() const { return (out_height + m - 1) / m; }
+  int64_t padded_width() const { return tiles_wide() * m + 2; }  // every tile's window, past the padding too
+  int64_t chunk() const {  // tiles per chunk: a multiple of the register tile's rows
+    const int64_t fit = kChunkBytes / (n * n * std::max(channels, out_channels) * 4) / kTileRows * kTileRows;
+    const int64_t whole_row = (tiles_wide() + kTileRows - 1) / kTileRows * kTileRows;
+    return std::clamp<int64_t>(fit, kTileRows, whole_row);
+  }
+};
+
+struct Scratch {
+  std::vector<float> rows;      // [n, padded_width, C]: the item's padded input rows
+  std::vector<float> inputs;    // [n * n, chunk, C]: the chunk's transformed input tiles
+  std::vector<float> products;  // [n * n, chunk, D]: their products with U
+  explicit Scratch(const Problem& p)
+      : rows(p.n * p.padded_width() * p.channels),
+        inputs(p.n * p.n * p.chunk() * p.channels),
+        products(p.n * p.n * p.chunk() * p.out_channels) {}
+};
+
+// Tiles first .. first + count - 1 of the item's row: B^T d B into s.inputs.
+template <int M>
+void TransformInputs(const Problem& p, int64_t first, int64_t count, Scratch& s) {
+  constexpr int N = Transforms<M>::kN;
+  const int64_t c_all = p.channels, row_floats = p.padded_width() * c_all, chunk = p.chunk();
+  for (int64_t t = 0; t < count; ++t) {
+    const float* window = s.rows.data() + (first + t) * M * c_all;
+    for (int64_t c = 0; c < c_all; c += kLanes) {
+      __m256 d[N][N], bt_d[N][N], v[N][N];
+      for (int i = 0; i < N; ++i)
+        for (int j = 0; j < N; ++j) d[i][j] = _mm256_loadu_ps(window + i * row_floats + j * c_all + c);
+      for (int j = 0; j < N; ++j) Apply(Transforms<M>::kBt, &d[0][j], N, &bt_d[0][j], N);  // B^T d
+      for (int i = 0; i < N; ++i) Apply(Transforms<M>::kBt, &bt_d[i][0], 1, &v[i][0], 1);  // (B^T d) B
+      for (int i = 0; i < N; ++i)
+        for (int j = 0; j < N; ++j) _mm256_storeu_ps(s.inputs.data() + ((i * N + j) * chunk + t) * c_all + c, v[i][j]);
+    }
+  }
+}
+
+// The chunk's products, one [chunk, C] x [C, D] per point of the tile.
+void Multiply(const Problem& p, int64_t count, Scratch& s) {
+  const int64_t c_all = p.channels, d_all = p.out_channels, chunk = p.chunk();
+  for (int64_t point = 0; point < p.n * p.n; ++point) {
+    const float* v = s.inputs.data() + point * chunk * c_all;
+    const float* u = p.u + point * c_all * d_all;
+    float* product = s.products.data() + point * chunk * d_all;
+    // Output channels outermost: U's [C, 16] panel stays in L1 while every
+    // row tile reads it.
+    for (int64_t d = 0; d < d_all; d += kTileCols) {
+      for (int64_t t = 0; t < count; t += kTileRows) {
+        Tile(v + t * c_all, c_all, 1, u + d, d_all, c_all, product + t * d_all + d, d_all, /*accumulate=*/false);
+      }
+    }
+  }
+}
+
+// Tiles first .. first + count - 1 of output tile row `tile_row` of image b:
+// A^T Y A, the part inside the output.
+template <int M>
+void TransformOutputs(const Problem& p, int64_t b, int64_t tile_row, int64_t first, int64_t count, const Scratch& s) {
+  constexpr int N = Transforms<M>::kN;
+  const int64_t d_all = p.out_channels, chunk = p.chunk();
+  const int64_t rows = std::min<int64_t>(M, p.out_height - tile_row * M);
+  float* y_tile_row = p.y + (b * p.out_height + tile_row * M) * p.out_width * d_all;
+  for (int64_t t = 0; t < count; ++t) {
+    const int64_t x0 = (first + t) * M, cols = std::min<int64_t>(M, p.out_width - x0);
+    for (int64_t d = 0; d < d_all; d += kLanes) {
+      __m256 prod[N][N], at_prod[M][N], out[M][M];
+      for (int i = 0; i < N; ++i)
+        for (int j = 0; j < N; ++j) prod[i][j] = _mm256_loadu_ps(s.products.data() + ((i * N + j) * chunk + t) * d_all + d);
+      for (int j = 0; j < N; ++j) Apply(Transforms<M>::kAt, &prod[0][j], N, &at_prod[0][j], N);  // A^T Y
+      for (int i = 0; i < M; ++i) Apply(Transforms<M>::kAt, &at_prod[i][0], 1, &out[i][0], 1);   // (A^T Y) A
+      for (int64_t i = 0; i < rows; ++i)
+        for (int64_t j = 0; j < cols; ++j) _mm256_storeu_ps(y_tile_row + (i * p.out_width + x0 + j) * d_all + d, out[i][j]);
+    }
+  }
+}
+
+template <int M>
+void TileRow(const Problem& p, int64_t item, Scratch& s) {
+  const int64_t b = item / p.tiles_high(), tile_row = item % p.tiles_high();
+  msjax::CopyPaddedRows(p, p.x, b, tile_row * M, p.n, p.padded_width(), s.rows.data());
+  const int64_t chunk = p.chunk(), tiles = p.tiles_wide();
+  for (int64_t first = 0; first < tiles; first += chunk) {
+    const int64_t count = std::min(chunk, tiles - first);
+    TransformInputs<M>(p, first, count, s);
+    Multiply(p, count, s);
+    TransformOutputs<M>(p, b, tile_row, first, count, s);
+  }
+}
+
+ffi::Error ConvWinograd(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> u, int64_t top,
+                        int64_t left, ffi::ResultBuffer<ffi::F32> y) {
+  const auto ud = u.dimensions();
+  const std::string name = "msjax_conv_winograd";
+  if (ud.size() != 4 || ud[0] != ud[1] || (ud[0] != 4 && ud[0] != 6)) {
+    return ffi::Error::InvalidArgument(name + ": the transformed kernel must be [n, n, C_in, C_out], n 4 or 6");
+  }
+  Problem p;
+  if (ffi::Error error = msjax::ReadConvShape(x.dimensions(), y->dimensions(), 3, 3, top, left, name, "y", p);
+      error.failure()) {
+    return error;
+  }
+  if (ud[2] != p.channels || ud[3] != p.out_channels || p.channels % kLanes != 0 || p.out_channels % kTileCols != 0) {
+    return ffi::Error::InvalidArgument(name + ": the transformed kernel must be [n, n, C_in, C_out] with C_in a multiple "
+                                       "of 8 and C_out of 16");
+  }
+  p.n = ud[0], p.m = ud[0] - 2;
+  p.x = x.typed_data();
+  p.u = u.typed_data();
+  p.y = y->typed_data();
+  if (p.batch == 0 || p.out_height == 0 || p.out_width == 0) return ffi::Error::Success();
+  msjax::ParallelFor(pool, p.batch * p.tiles_high(), [&] {
+    return [&p, scratch = std::make_shared<Scratch>(p)](int64_t item) {
+      if (p.m == 4) {
+        TileRow<4>(p, item, *scratch);
+      } else {
+        TileRow<2>(p, item, *scratch);
+      }
+    };
+  });
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MsjaxConvWinograd, ConvWinograd,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int64_t>("top")
+                                  .Attr<int64_t>("left")
+                                  .Ret<ffi::Buffer<ffi::F32>>());
