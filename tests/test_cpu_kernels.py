@@ -359,19 +359,20 @@ def forward_targets(compiled_text: str) -> list[str]:
 
 @needs_kernels
 @pytest.mark.parametrize("tile", [2, 4])
+@pytest.mark.parametrize("kernel_hw", [(3, 3), (3, 1)])
 @pytest.mark.parametrize("shape, padding, out_channels", [
     ((1, 5, 7, 8), ((1, 1), (1, 1)), 16),      # smaller than one 4x4 tile's rows, ragged columns
-    ((2, 9, 12, 32), ((1, 1), (1, 1)), 32),    # the output convs' channels
+    ((2, 9, 12, 32), ((1, 1), (1, 1)), 96),    # the output convs' channels (96: a 3x1 conv's 3 x 32)
     ((2, 70, 19, 48), ((1, 1), (1, 1)), 64),   # layer1_rn's channels, many tile rows
     ((1, 10, 12, 16), ((0, 2), (2, 0)), 32),   # uneven padding
     ((1, 12, 9, 16), ((2, 2), (2, 2)), 16),    # an input gradient's padding (kh - 1)
     ((2, 3, 4, 5, 8), ((1, 0), (0, 1)), 16),   # two leading axes, one-sided padding
-    ((1, 6, 57, 200), ((1, 1), (1, 1)), 16),   # 15 tiles of 4 a row: more than one chunk
+    ((1, 6, 57, 200), ((1, 1), (1, 1)), 16),   # 15 tiles of 4 a row (57 of 1 for 3x1): more than one chunk
 ])
-def test_conv_winograd_matches_numpy(shape, padding, out_channels, tile):
-  rng = np.random.default_rng(sum(shape) + tile)
+def test_conv_winograd_matches_numpy(shape, padding, out_channels, kernel_hw, tile):
+  rng = np.random.default_rng(sum(shape) + tile + kernel_hw[1])
   x = rng.normal(size=shape).astype(np.float32)
-  kernel = rng.normal(size=(3, 3, shape[-1], out_channels)).astype(np.float32)
+  kernel = rng.normal(size=(*kernel_hw, shape[-1], out_channels)).astype(np.float32)
   assert cpu_conv.winograd_supported(x, kernel, padding)
   compiled = jax.jit(lambda x, k: cpu_conv.forward(x, k, padding, tile=tile)).lower(x, kernel).compile()
   assert forward_targets(compiled.as_text()) == ["msjax_conv_winograd"]
@@ -387,12 +388,14 @@ def test_conv_winograd_matches_numpy(shape, padding, out_channels, tile):
 @needs_kernels
 def test_winograd_tile_by_width_and_channels(monkeypatch):
   padding = ((1, 1), (1, 1))
-  tile = lambda h, w, c, d=64, k=3: cpu_conv.winograd_tile(
-      jnp.zeros((1, h, w, c), jnp.float32), jnp.zeros((k, k, c, d), jnp.float32), padding)
+  tile = lambda h, w, c, d=64, k=(3, 3): cpu_conv.winograd_tile(
+      jnp.zeros((1, h, w, c), jnp.float32), jnp.zeros((*k, c, d), jnp.float32), padding)
   assert tile(148, 148, 64) == 4 and tile(74, 74, 64) == 4 and tile(5, 64, 64) == 4
   assert tile(37, 37, 64) == 2 and tile(19, 19, 64) == 2 and tile(80, 63, 64) == 2  # narrower than WINOGRAD_WIDE
   assert tile(19, 19, 384) == 0  # more channels than WINOGRAD_MAX_CHANNELS: the direct kernel
-  assert tile(148, 148, 12) == 0 and tile(148, 148, 64, k=1) == 0 and tile(148, 148, 64, d=8) == 0
+  assert tile(20, 8, 64, d=96, k=(3, 1)) == 4  # a 3x1 kernel: tiles of 4 rows by 1 column, at any width
+  assert tile(148, 148, 12) == 0 and tile(148, 148, 64, k=(1, 1)) == 0 and tile(148, 148, 64, d=8) == 0
+  assert tile(148, 148, 64, k=(1, 3)) == 0
   monkeypatch.setattr(cpu_conv, "WINOGRAD", False)
   assert tile(148, 148, 64) == 0
 
@@ -400,7 +403,7 @@ def test_winograd_tile_by_width_and_channels(monkeypatch):
 @needs_kernels
 def test_conv_winograd_rejects_what_it_cannot_run():
   x, padding = jnp.ones((1, 8, 8, 12), jnp.float32), ((1, 1), (1, 1))
-  with pytest.raises(ValueError, match="no Winograd form with 4x4 tiles .* C_in a multiple of 8"):
+  with pytest.raises(ValueError, match="no Winograd form with 4x4 tiles .* 3x3 or 3x1 float32 kernel, C_in a multiple of 8"):
     cpu_conv.forward(x, jnp.ones((3, 3, 12, 16), jnp.float32), padding, tile=4)
   with pytest.raises(ValueError, match="no Winograd form with 3x3 tiles"):
     cpu_conv.forward(x[..., :8], jnp.ones((3, 3, 8, 16), jnp.float32), padding, tile=3)

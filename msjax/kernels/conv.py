@@ -3,10 +3,11 @@
 
 `forward(x, kernel, padding)` takes x `[..., H, W, C_in]` and the kernel
 `[kh, kw, C_in, C_out]` (float32) and returns `[..., Ho, Wo, C_out]`, what
-`lax.conv_general_dilated` returns with that explicit padding. A 3x3 conv
-runs by Winograd's F(m x m, 3 x 3) where `winograd_tile` says (4x or 2.25x
-fewer multiplies; float32 rounding ~10x the direct conv's at m = 4, ~4e-6
-of the output's largest value), any other the direct kernel.
+`lax.conv_general_dilated` returns with that explicit padding. A 3x3
+(or 3x1) conv runs by Winograd's F(m x m, 3 x 3) (or F(m, 3)) where
+`winograd_tile` says (4x or 2.25x fewer multiplies; 2x for 3x1 at m = 4; float32
+rounding ~10x the direct conv's at m = 4, ~5e-6 of the output's largest
+value), any other the direct kernel.
 
 `kernel_gradient(x, dy, kernel_shape, padding)` takes x `[..., H, W, C_in]`
 and the output gradient dy `[..., Ho, Wo, C_out]` (float32) and returns dK
@@ -60,15 +61,17 @@ def forward_supported(x, kernel, padding) -> bool:
 
 def winograd_supported(x, kernel, padding) -> bool:
   """Whether the Winograd kernel can run: where the forward kernel runs, for
-  a 3x3 kernel with C_in a multiple of 8."""
-  return kernel.shape[:2] == (3, 3) and kernel.shape[2] % 8 == 0 and forward_supported(x, kernel, padding)
+  a 3x3 or 3x1 kernel with C_in a multiple of 8."""
+  return (kernel.shape[:2] in ((3, 3), (3, 1)) and kernel.shape[2] % 8 == 0
+          and forward_supported(x, kernel, padding))
 
 
 def winograd_tile(x, kernel, padding) -> int:
   """The output tile m of the Winograd form F(m x m, 3 x 3) that `forward`
   runs by default, or 0 for the direct kernel: Winograd where it can run,
-  with at most `WINOGRAD_MAX_CHANNELS` input channels; m = 4 for outputs at
-  least `WINOGRAD_WIDE` wide, else 2.
+  with at most `WINOGRAD_MAX_CHANNELS` input channels; m = 4 for a 3x1
+  kernel (tiles of m rows by 1 column, F(m, 3) down the rows) and for a 3x3
+  one with outputs at least `WINOGRAD_WIDE` wide, else 2.
 
   Measured here (bench/conv_winograd.py, batch 1 and 8), against the direct
   kernel: m = 4 took 0.3-0.6x its time at the heads' maps of 148x148 and
@@ -78,17 +81,23 @@ def winograd_tile(x, kernel, padding) -> int:
   each row of tiles, a few tiles' work where the map is narrow. With 384
   input channels (layer4_rn, 19x19, 3.5 MB transformed) both were up to
   2-3x slower at batch 1. In the `auto` program WINOGRAD_WIDE = 32 and 64
-  took the same time (bench/ab_setting.py).
+  took the same time (bench/ab_setting.py). The output layers' 3x1 convs
+  (`[B, ~60, 148 or 296, 64 or 32]` to 96 channels) took 0.62-0.66x the
+  direct kernel's time with m = 4, and 0.85x at batch 8 and 296 columns,
+  where writing the output is most of it.
   """
   if not (WINOGRAD and kernel.shape[2] <= WINOGRAD_MAX_CHANNELS and winograd_supported(x, kernel, padding)):
     return 0
-  out_width = x.shape[-2] + sum(padding[1]) - 2
-  return 4 if out_width >= WINOGRAD_WIDE else 2
+  out_width = x.shape[-2] + sum(padding[1]) - kernel.shape[1] + 1
+  return 4 if kernel.shape[1] == 1 or out_width >= WINOGRAD_WIDE else 2
 
 
 def winograd_kernel(kernel, tile: int):
-  """U = G K G^T `[n, n, C_in, C_out]` (n = tile + 2) of a 3x3 kernel `[3, 3, C_in, C_out]`."""
+  """U = G K G^T `[n, n, C_in, C_out]` (n = tile + 2) of a 3x3 kernel `[3, 3,
+  C_in, C_out]`, or G K `[n, 1, C_in, C_out]` of a 3x1 one."""
   g = jnp.asarray(_WINOGRAD_G[tile], kernel.dtype)
+  if kernel.shape[1] == 1:
+    return jnp.einsum("ai,ijcd->ajcd", g, kernel, precision=jax.lax.Precision.HIGHEST)
   return jnp.einsum("ai,ijcd,bj->abcd", g, kernel, g, precision=jax.lax.Precision.HIGHEST)
 
 
@@ -115,7 +124,7 @@ def forward(x, kernel, padding, tile: int | None = None):
   if tile:
     if tile not in _WINOGRAD_G or not winograd_supported(x, kernel, padding):
       raise ValueError(f"conv: no Winograd form with {tile}x{tile} tiles for x {x.shape}, kernel {kernel.shape}: "
-                       "it takes 2 or 4, a 3x3 float32 kernel, C_in a multiple of 8 and C_out of 16")
+                       "it takes 2 or 4, a 3x3 or 3x1 float32 kernel, C_in a multiple of 8 and C_out of 16")
     # The kernel's transform is plain JAX: under a vmap over kernels it is batched with them.
     return _vmappable_forward(out, kernel.shape[-1], top, left, "msjax_conv_winograd")(
         x, winograd_kernel(kernel, tile))

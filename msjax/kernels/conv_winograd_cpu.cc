@@ -1,11 +1,16 @@
-// A stride-1 3x3 convolution by Winograd's minimal filtering, F(m x m, 3 x 3),
-// on x86-64 CPUs (AVX2, FMA), as an XLA FFI custom call: msjax/kernels/conv.py
-// is its JAX side, which also transforms the kernel.
+// A stride-1 3x3 (or 3x1) convolution by Winograd's minimal filtering,
+// F(m x m, 3 x 3) (or F(m, 3) down the rows), on x86-64 CPUs (AVX2, FMA), as
+// an XLA FFI custom call: msjax/kernels/conv.py is its JAX side, which also
+// transforms the kernel.
 //
 // x [..., H, W, C] (channels last), the transformed kernel U [n, n, C, D]
 // (n = m + 2; U[a, b] = (G K G^T)[a, b] over each (c, d)) and the conv's zero
 // padding `top` and `left` -> y [..., Ho, Wo, D], the 3x3 conv of x with K:
 //   y[y0, x0, d] = sum_{i, j, c} x_pad[y0 + i, x0 + j, c] K[i, j, c, d].
+// For a [3, 1] kernel, U is [n, 1, C, D] (U[a, 0] = (G K[:, 0])[a]) and the
+// tiles are m rows by one column: n / m multiplies per output where the
+// direct conv has 3 (msjax/models/output_layers.py's conv before the column
+// upsample).
 //
 // Why: the DPT heads' 3x3 convs ran at ~135-156 GFLOP/s in the direct kernel
 // (conv_forward_cpu.cc), at the float32 matmul peak of this 2-core machine,
@@ -100,11 +105,13 @@ struct Problem : msjax::ConvShape {
   const float *x, *u;
   float* y;
   int64_t m = 0, n = 0;
-  int64_t tiles_wide() const { return (out_width + m - 1) / m; }
+  int64_t tile_width() const { return kw == 3 ? m : 1; }      // output columns per tile
+  int64_t points() const { return kw == 3 ? n * n : n; }      // of a tile's transform
+  int64_t tiles_wide() const { return (out_width + tile_width() - 1) / tile_width(); }
   int64_t tiles_high() const { return (out_height + m - 1) / m; }
-  int64_t padded_width() const { return tiles_wide() * m + 2; }  // every tile's window, past the padding too
+  int64_t padded_width() const { return tiles_wide() * tile_width() + kw - 1; }  // every tile's window, past the padding too
   int64_t chunk() const {  // tiles per chunk: a multiple of the register tile's rows
-    const int64_t fit = kChunkBytes / (n * n * std::max(channels, out_channels) * 4) / kTileRows * kTileRows;
+    const int64_t fit = kChunkBytes / (points() * std::max(channels, out_channels) * 4) / kTileRows * kTileRows;
     const int64_t whole_row = (tiles_wide() + kTileRows - 1) / kTileRows * kTileRows;
     return std::clamp<int64_t>(fit, kTileRows, whole_row);
   }
@@ -112,29 +119,37 @@ struct Problem : msjax::ConvShape {
 
 struct Scratch {
   std::vector<float> rows;      // [n, padded_width, C]: the item's padded input rows
-  std::vector<float> inputs;    // [n * n, chunk, C]: the chunk's transformed input tiles
-  std::vector<float> products;  // [n * n, chunk, D]: their products with U
+  std::vector<float> inputs;    // [points, chunk, C]: the chunk's transformed input tiles
+  std::vector<float> products;  // [points, chunk, D]: their products with U
   explicit Scratch(const Problem& p)
       : rows(p.n * p.padded_width() * p.channels),
-        inputs(p.n * p.n * p.chunk() * p.channels),
-        products(p.n * p.n * p.chunk() * p.out_channels) {}
+        inputs(p.points() * p.chunk() * p.channels),
+        products(p.points() * p.chunk() * p.out_channels) {}
 };
 
-// Tiles first .. first + count - 1 of the item's row: B^T d B into s.inputs.
-template <int M>
+// Tiles first .. first + count - 1 of the item's row: B^T d B (KW = 3) or
+// B^T d (KW = 1) into s.inputs.
+template <int M, int KW>
 void TransformInputs(const Problem& p, int64_t first, int64_t count, Scratch& s) {
   constexpr int N = Transforms<M>::kN;
+  constexpr int NW = KW == 3 ? N : 1;  // a tile's input columns
   const int64_t c_all = p.channels, row_floats = p.padded_width() * c_all, chunk = p.chunk();
   for (int64_t t = 0; t < count; ++t) {
-    const float* window = s.rows.data() + (first + t) * M * c_all;
+    const float* window = s.rows.data() + (first + t) * (KW == 3 ? M : 1) * c_all;
     for (int64_t c = 0; c < c_all; c += kLanes) {
-      __m256 d[N][N], bt_d[N][N], v[N][N];
+      __m256 d[N][NW], bt_d[N][NW], v[N][NW];
       for (int i = 0; i < N; ++i)
-        for (int j = 0; j < N; ++j) d[i][j] = _mm256_loadu_ps(window + i * row_floats + j * c_all + c);
-      for (int j = 0; j < N; ++j) Apply(Transforms<M>::kBt, &d[0][j], N, &bt_d[0][j], N);  // B^T d
-      for (int i = 0; i < N; ++i) Apply(Transforms<M>::kBt, &bt_d[i][0], 1, &v[i][0], 1);  // (B^T d) B
+        for (int j = 0; j < NW; ++j) d[i][j] = _mm256_loadu_ps(window + i * row_floats + j * c_all + c);
+      for (int j = 0; j < NW; ++j) Apply(Transforms<M>::kBt, &d[0][j], NW, &bt_d[0][j], NW);  // B^T d
+      if constexpr (KW == 3) {
+        for (int i = 0; i < N; ++i) Apply(Transforms<M>::kBt, &bt_d[i][0], 1, &v[i][0], 1);  // (B^T d) B
+      } else {
+        for (int i = 0; i < N; ++i) v[i][0] = bt_d[i][0];
+      }
       for (int i = 0; i < N; ++i)
-        for (int j = 0; j < N; ++j) _mm256_storeu_ps(s.inputs.data() + ((i * N + j) * chunk + t) * c_all + c, v[i][j]);
+        for (int j = 0; j < NW; ++j) {
+          _mm256_storeu_ps(s.inputs.data() + ((i * NW + j) * chunk + t) * c_all + c, v[i][j]);
+        }
     }
   }
 }
@@ -142,7 +157,7 @@ void TransformInputs(const Problem& p, int64_t first, int64_t count, Scratch& s)
 // The chunk's products, one [chunk, C] x [C, D] per point of the tile.
 void Multiply(const Problem& p, int64_t count, Scratch& s) {
   const int64_t c_all = p.channels, d_all = p.out_channels, chunk = p.chunk();
-  for (int64_t point = 0; point < p.n * p.n; ++point) {
+  for (int64_t point = 0; point < p.points(); ++point) {
     const float* v = s.inputs.data() + point * chunk * c_all;
     const float* u = p.u + point * c_all * d_all;
     float* product = s.products.data() + point * chunk * d_all;
@@ -157,37 +172,44 @@ void Multiply(const Problem& p, int64_t count, Scratch& s) {
 }
 
 // Tiles first .. first + count - 1 of output tile row `tile_row` of image b:
-// A^T Y A, the part inside the output.
-template <int M>
+// A^T Y A (KW = 3) or A^T Y (KW = 1), the part inside the output.
+template <int M, int KW>
 void TransformOutputs(const Problem& p, int64_t b, int64_t tile_row, int64_t first, int64_t count, const Scratch& s) {
   constexpr int N = Transforms<M>::kN;
+  constexpr int NW = KW == 3 ? N : 1, MW = KW == 3 ? M : 1;  // a tile's input and output columns
   const int64_t d_all = p.out_channels, chunk = p.chunk();
   const int64_t rows = std::min<int64_t>(M, p.out_height - tile_row * M);
   float* y_tile_row = p.y + (b * p.out_height + tile_row * M) * p.out_width * d_all;
   for (int64_t t = 0; t < count; ++t) {
-    const int64_t x0 = (first + t) * M, cols = std::min<int64_t>(M, p.out_width - x0);
+    const int64_t x0 = (first + t) * MW, cols = std::min<int64_t>(MW, p.out_width - x0);
     for (int64_t d = 0; d < d_all; d += kLanes) {
-      __m256 prod[N][N], at_prod[M][N], out[M][M];
+      __m256 prod[N][NW], at_prod[M][NW], out[M][MW];
       for (int i = 0; i < N; ++i)
-        for (int j = 0; j < N; ++j) prod[i][j] = _mm256_loadu_ps(s.products.data() + ((i * N + j) * chunk + t) * d_all + d);
-      for (int j = 0; j < N; ++j) Apply(Transforms<M>::kAt, &prod[0][j], N, &at_prod[0][j], N);  // A^T Y
-      for (int i = 0; i < M; ++i) Apply(Transforms<M>::kAt, &at_prod[i][0], 1, &out[i][0], 1);   // (A^T Y) A
+        for (int j = 0; j < NW; ++j) {
+          prod[i][j] = _mm256_loadu_ps(s.products.data() + ((i * NW + j) * chunk + t) * d_all + d);
+        }
+      for (int j = 0; j < NW; ++j) Apply(Transforms<M>::kAt, &prod[0][j], NW, &at_prod[0][j], NW);  // A^T Y
+      if constexpr (KW == 3) {
+        for (int i = 0; i < M; ++i) Apply(Transforms<M>::kAt, &at_prod[i][0], 1, &out[i][0], 1);  // (A^T Y) A
+      } else {
+        for (int i = 0; i < M; ++i) out[i][0] = at_prod[i][0];
+      }
       for (int64_t i = 0; i < rows; ++i)
         for (int64_t j = 0; j < cols; ++j) _mm256_storeu_ps(y_tile_row + (i * p.out_width + x0 + j) * d_all + d, out[i][j]);
     }
   }
 }
 
-template <int M>
+template <int M, int KW>
 void TileRow(const Problem& p, int64_t item, Scratch& s) {
   const int64_t b = item / p.tiles_high(), tile_row = item % p.tiles_high();
   msjax::CopyPaddedRows(p, p.x, b, tile_row * M, p.n, p.padded_width(), s.rows.data());
   const int64_t chunk = p.chunk(), tiles = p.tiles_wide();
   for (int64_t first = 0; first < tiles; first += chunk) {
     const int64_t count = std::min(chunk, tiles - first);
-    TransformInputs<M>(p, first, count, s);
+    TransformInputs<M, KW>(p, first, count, s);
     Multiply(p, count, s);
-    TransformOutputs<M>(p, b, tile_row, first, count, s);
+    TransformOutputs<M, KW>(p, b, tile_row, first, count, s);
   }
 }
 
@@ -195,17 +217,18 @@ ffi::Error ConvWinograd(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buff
                         int64_t left, ffi::ResultBuffer<ffi::F32> y) {
   const auto ud = u.dimensions();
   const std::string name = "msjax_conv_winograd";
-  if (ud.size() != 4 || ud[0] != ud[1] || (ud[0] != 4 && ud[0] != 6)) {
-    return ffi::Error::InvalidArgument(name + ": the transformed kernel must be [n, n, C_in, C_out], n 4 or 6");
+  if (ud.size() != 4 || (ud[1] != ud[0] && ud[1] != 1) || (ud[0] != 4 && ud[0] != 6)) {
+    return ffi::Error::InvalidArgument(name + ": the transformed kernel must be [n, n or 1, C_in, C_out], n 4 or 6");
   }
   Problem p;
-  if (ffi::Error error = msjax::ReadConvShape(x.dimensions(), y->dimensions(), 3, 3, top, left, name, "y", p);
+  const int64_t kw = ud[1] == 1 ? 1 : 3;
+  if (ffi::Error error = msjax::ReadConvShape(x.dimensions(), y->dimensions(), 3, kw, top, left, name, "y", p);
       error.failure()) {
     return error;
   }
   if (ud[2] != p.channels || ud[3] != p.out_channels || p.channels % kLanes != 0 || p.out_channels % kTileCols != 0) {
-    return ffi::Error::InvalidArgument(name + ": the transformed kernel must be [n, n, C_in, C_out] with C_in a multiple "
-                                       "of 8 and C_out of 16");
+    return ffi::Error::InvalidArgument(name + ": the transformed kernel must be [n, n or 1, C_in, C_out] with C_in a "
+                                       "multiple of 8 and C_out of 16");
   }
   p.n = ud[0], p.m = ud[0] - 2;
   p.x = x.typed_data();
@@ -214,10 +237,10 @@ ffi::Error ConvWinograd(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buff
   if (p.batch == 0 || p.out_height == 0 || p.out_width == 0) return ffi::Error::Success();
   msjax::ParallelFor(pool, p.batch * p.tiles_high(), [&] {
     return [&p, scratch = std::make_shared<Scratch>(p)](int64_t item) {
-      if (p.m == 4) {
-        TileRow<4>(p, item, *scratch);
+      if (p.kw == 3) {
+        p.m == 4 ? TileRow<4, 3>(p, item, *scratch) : TileRow<2, 3>(p, item, *scratch);
       } else {
-        TileRow<2>(p, item, *scratch);
+        p.m == 4 ? TileRow<4, 1>(p, item, *scratch) : TileRow<2, 1>(p, item, *scratch);
       }
     };
   });
