@@ -2,13 +2,13 @@
 
   .venv/bin/python bench/ab_setting.py msjax.models.conv.MIN_CHUNKS 4 1
                                        [--rounds 12] [--size 518] [--batch 2]
-                                       [--program train|forward|auto]
+                                       [--program train|forward|auto|multi_anchor]
   .venv/bin/python bench/ab_setting.py xla:xla_cpu_experimental_ynn_fusion_type \
                                        default LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT
 
 Sets the attribute to the first value and compiles bench/train_step.py's msjax
 step (`--program forward`: the one-anchor Metric-Solver forward, batch 1 by
-default; `auto`: its `auto_heads`), then does the same with the second value. Between the builds it calls
+default; `auto`: its `auto_heads`; `multi_anchor`: both heads for every anchor), then does the same with the second value. Between the builds it calls
 `jax.clear_caches()`: jax caches the traces of custom_vjp rules, and without
 the call the second build compiled the first's program. It then warms up
 both and times them alternately, step by step: A, B, A, B, ...
@@ -89,8 +89,9 @@ def _set(setting):
 
 def _forward_program(size: int, batch: int, program: str):
   """(jitted forward, its inputs): the Metric-Solver vits forward with random
-  weights at anchor index 3 (10 m), or its `auto_heads` (every anchor's
-  near head and the largest anchor's far head), compiled with msjax's options."""
+  weights at anchor index 3 (10 m), its `auto_heads` (every anchor's near
+  head and the largest anchor's far head) or its `multi_anchor` (both heads
+  for every anchor), compiled with msjax's options."""
   import jax
   import jax.numpy as jnp
   import numpy as np
@@ -104,7 +105,8 @@ def _forward_program(size: int, batch: int, program: str):
   if program == "forward":
     fn = lambda params, x: model.apply({"params": params}, x, anchor)
   else:
-    fn = lambda params, x: model.apply({"params": params}, x, method="auto_heads")
+    method = "auto_heads" if program == "auto" else "multi_anchor"
+    fn = lambda params, x: model.apply({"params": params}, x, method=method)
   return jax.jit(fn, compiler_options=xla_options.compiler_options()), (params, x)
 
 
@@ -116,8 +118,8 @@ def main() -> int:
   parser.add_argument("--rounds", type=int, default=12, help="timed pairs of steps")
   parser.add_argument("--size", type=int, default=518)
   parser.add_argument("--batch", type=int, default=None, help="default 2 for the train step, 1 for a forward")
-  parser.add_argument("--program", default="train", choices=("train", "forward", "auto"),
-                      help="the train step, the one-anchor Metric-Solver forward, or its `auto_heads` forward")
+  parser.add_argument("--program", default="train", choices=("train", "forward", "auto", "multi_anchor"),
+                      help="the train step, the one-anchor Metric-Solver forward, its `auto_heads` or `multi_anchor`")
   args = parser.parse_args()
   args.batch = args.batch or (2 if args.program == "train" else 1)
 
