@@ -1,12 +1,13 @@
 """Where the time goes: a `jax.profiler` trace of one msjax program, per XLA op,
 grouped by the part of the model it belongs to and by the kind of op.
 
-  .venv/bin/python bench/xla_profile.py [--program forward|auto|train] [--encoder vits]
+  .venv/bin/python bench/xla_profile.py [--program forward|auto|multi_anchor|train] [--encoder vits]
                                     [--size 518] [--batch 1] [--runs 3] [--top 12]
 
 Programs (random weights, float32): `forward` is Metric-Solver with one anchor
 (encoder, near and far heads), `auto` what the `auto` rule reads (8 near
-heads, the largest anchor's far head), `train` the train step of
+heads, the largest anchor's far head), `multi_anchor` both heads for all 8
+anchors, `train` the train step of
 bench/train_step.py (loss, gradient, AdamW). The program is compiled, run
 once, then traced for `--runs` runs with XLA:CPU's per-op trace events
 (`--xla_cpu_enable_xprof_traceme`). Each op of the compiled HLO is named by
@@ -81,10 +82,11 @@ def program(name: str, encoder: str, size: int, batch: int):
   jit = functools.partial(jax.jit, compiler_options=xla_options.compiler_options())  # as msjax's predictors
   if name == "forward":
     fn = jit(lambda p, x: model.apply({"params": p}, x, jnp.full((x.shape[0],), 3, jnp.int32)))
-  elif name == "auto":
-    fn = jit(lambda p, x: model.apply({"params": p}, x, method="auto_heads"))
+  elif name in ("auto", "multi_anchor"):
+    method = "auto_heads" if name == "auto" else "multi_anchor"
+    fn = jit(lambda p, x: model.apply({"params": p}, x, method=method))
   else:
-    raise SystemExit(f"bench/xla_profile.py: --program {name!r}: expected forward, auto or train")
+    raise SystemExit(f"bench/xla_profile.py: --program {name!r}: expected forward, auto, multi_anchor or train")
   return fn, (params, images)
 
 
