@@ -23,8 +23,10 @@ On x86-64 CPUs with AVX2 and FMA, msjax's own kernels replace XLA's ops
 where the channels fit their register tile:
 - the kernel gradient (msjax/kernels/conv_kernel_gradient_cpu.cc) this form,
   where kw * C_in is a multiple of 6 and C_out of 16;
-- the forward and the input gradient (msjax/kernels/conv_forward_cpu.cc)
-  XLA's convolution, where the output has a multiple of 16 channels.
+- the forward and the input gradient (msjax/kernels/conv_forward_cpu.cc,
+  or Winograd's form in conv_winograd_cpu.cc for most 3x3 and 3x1 kernels:
+  msjax/kernels/conv.py's `winograd_tile`) XLA's convolution, where the
+  output has a multiple of 16 channels.
 All of the DPT heads' 3x3 convs qualify. Elsewhere on CPU (`lax.platform_dependent`)
 this form runs for maps of at least `MIN_CHUNKS` chunks per image; smaller
 maps and GPUs and TPUs keep XLA's ops.
@@ -60,8 +62,8 @@ def _xla_conv(x, kernel, padding: Padding):
 
 
 def _conv(x, kernel, padding: Padding):
-  """The forward and the input gradient: msjax's kernel on CPU where it runs
-  (msjax/kernels/conv_forward_cpu.cc), XLA's conv elsewhere."""
+  """The forward and the input gradient: msjax's kernels on CPU where they run
+  (msjax/kernels/conv.py's `forward`), XLA's conv elsewhere."""
   if cpu_conv.forward_supported(x, kernel, padding):
     return lax.platform_dependent(x, kernel, cpu=lambda x, k: cpu_conv.forward(x, k, padding),
                                   default=lambda x, k: _xla_conv(x, k, padding))
