@@ -34,7 +34,7 @@ from msjax.kernels.batched import batched
 
 ENABLED = True  # read when a program is traced: False keeps XLA's ops for both (an A/B in one process)
 FORWARD = True  # the same for the forward kernel alone
-WINOGRAD = True  # the same for the Winograd form of 3x3 convs (False: the direct forward kernel)
+WINOGRAD = True  # the same for the Winograd form of 3x3 and 3x1 convs (False: the direct forward kernel)
 WINOGRAD_MAX_CHANNELS = 128  # more input channels keep the direct kernel
 WINOGRAD_WIDE = 64  # outputs at least this wide take 4x4 output tiles, narrower ones 2x2
 
