@@ -63,6 +63,19 @@ inline void CopyPaddedRows(const ConvShape& p, const float* x, int64_t b, int64_
   }
 }
 
+// The binding both forward kernels share (conv_forward_cpu.cc, conv_winograd_cpu.cc):
+// the thread pool, x and the (possibly transformed) kernel, the padding `top`
+// and `left`, and y.
+inline auto ConvForwardBinding() {
+  return xla::ffi::Ffi::Bind()
+      .Ctx<xla::ffi::ThreadPool>()
+      .Arg<xla::ffi::Buffer<xla::ffi::F32>>()
+      .Arg<xla::ffi::Buffer<xla::ffi::F32>>()
+      .Attr<int64_t>("top")
+      .Attr<int64_t>("left")
+      .Ret<xla::ffi::Buffer<xla::ffi::F32>>();
+}
+
 }  // namespace msjax
 
 #endif  // MSJAX_KERNELS_CONV_SHAPE_H_
