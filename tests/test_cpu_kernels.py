@@ -18,7 +18,7 @@ from jax import lax
 from msjax.kernels import attention as cpu_attention
 from msjax.kernels import conv as cpu_conv
 from msjax.kernels import library
-from msjax.models import conv
+from msjax.models import conv, output_layers
 from msjax.models.attention import token_attention
 from test_conv import numpy_kernel_gradient
 
@@ -495,7 +495,7 @@ def test_model_conv_runs_the_forward_kernel_in_its_forward_and_input_gradient(mo
 _SHARDED_CONV = """
 import jax, jax.numpy as jnp, numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
-from msjax.models import conv
+from msjax.models import conv, output_layers
 mesh = Mesh(np.array(jax.devices()), ("data",))
 rng = np.random.default_rng(0)
 x = rng.normal(size=(4, 13, 11, 32)).astype(np.float32)
@@ -536,7 +536,136 @@ def test_kernel_gradients_are_bit_exact_from_call_to_call():
   d_out = rng.normal(size=(1, 300, 16)).astype(np.float32)
   out, log_sum_exp = cpu_attention.token_attention_forward(qkv, 1)
   attention_gradient = jax.jit(lambda *a: cpu_attention.token_attention_backward(*a, 1))
+  taps = output_layers.conv_column_taps(40, 71)
+  last_stage = jax.jit(lambda x, k, *w: cpu_conv.upsample_output(x, k, taps, *w, True))
+  stage_weights = (kernel, *(rng.normal(size=s).astype(np.float32) for s in ((16,), (16, 2), (2,))))
   for gradient, args in ((conv_gradient, (x, dy)), (conv_forward, (x, kernel)), (conv_winograd[2], (x, kernel)),
-                         (conv_winograd[4], (x, kernel)), (attention_gradient, (qkv, out, log_sum_exp, d_out))):
+                         (conv_winograd[4], (x, kernel)), (last_stage, (x, *stage_weights)),
+                         (attention_gradient, (qkv, out, log_sum_exp, d_out))):
     first = np.asarray(gradient(*args)).tobytes()
     assert all(np.asarray(gradient(*args)).tobytes() == first for _ in range(8))
+
+
+def numpy_upsample_output(x_rows, kernel, out_width, bias, out_kernel, out_bias, relu):
+  """A DPT head's last output stage the plain way, in float64: x_rows
+  `[..., R + 2, w, C]`'s columns upsampled (bilinear, align_corners) to
+  out_width, the 3x3 conv (column padding 1; the rows' halo is in x_rows),
+  bias, ReLU if `relu`, the 1x1 conv -> `[..., R, out_width, n]`."""
+  x = np.asarray(x_rows, np.float64)
+  w = x.shape[-2]
+  src = np.arange(out_width) * ((w - 1) / (out_width - 1) if out_width > 1 else 0.0)
+  i0 = np.minimum(np.floor(src).astype(int), w - 1)
+  i1 = np.minimum(i0 + 1, w - 1)
+  t = (src - i0)[:, None]
+  up = x[..., i0, :] * (1 - t) + x[..., i1, :] * t
+  up = np.pad(up, [(0, 0)] * (up.ndim - 2) + [(1, 1), (0, 0)])
+  rows, k = x.shape[-3] - 2, np.asarray(kernel, np.float64)
+  y = sum(up[..., i:i + rows, j:j + out_width, :] @ k[i, j] for i in range(3) for j in range(3))
+  y = y + np.asarray(bias, np.float64)
+  if relu:
+    y = np.maximum(y, 0)
+  return y @ np.asarray(out_kernel, np.float64) + np.asarray(out_bias, np.float64)
+
+
+def _numpy_upsample_rows(x, out_rows):
+  """x `[B, h, w, C]`'s rows upsampled (bilinear, align_corners) to out_rows."""
+  h = x.shape[1]
+  src = np.arange(out_rows) * ((h - 1) / (out_rows - 1) if out_rows > 1 else 0.0)
+  i0 = np.minimum(np.floor(src).astype(int), h - 1)
+  i1 = np.minimum(i0 + 1, h - 1)
+  t = (src - i0)[:, None, None]
+  return x[:, i0] * (1 - t) + x[:, i1] * t
+
+
+def _last_stage_arguments(rng, shape, out_channels, outputs):
+  channels = shape[-1]
+  x = rng.normal(size=shape).astype(np.float32)
+  kernel = (rng.normal(size=(3, 3, channels, out_channels)) / np.sqrt(9 * channels)).astype(np.float32)
+  bias = (rng.normal(size=out_channels) * 0.1).astype(np.float32)
+  out_kernel = rng.normal(size=(out_channels, outputs)).astype(np.float32)
+  out_bias = rng.normal(size=outputs).astype(np.float32)
+  return x, kernel, bias, out_kernel, out_bias
+
+
+@needs_kernels
+@pytest.mark.parametrize("shape, out_width, out_channels, outputs, relu", [
+    ((1, 3, 5, 8), 9, 16, 1, True),           # one row: less than a tile of 4 rows
+    ((2, 11, 7, 8), 13, 16, 2, False),        # 9 rows: two tiles and a ragged one; no ReLU
+    ((2, 3, 6, 20, 16), 37, 32, 2, True),     # two leading axes
+    ((1, 6, 60, 32), 103, 32, 2, True),       # a DPT head's channels; 60 columns: two chunks of tiles
+    ((1, 4, 12, 16), 12, 64, 1, True),        # columns kept (W = w)
+])
+def test_conv_upsample_output_matches_numpy(shape, out_width, out_channels, outputs, relu):
+  rng = np.random.default_rng(sum(shape) + out_width)
+  x, kernel, bias, out_kernel, out_bias = _last_stage_arguments(rng, shape, out_channels, outputs)
+  taps = output_layers.conv_column_taps(shape[-2], out_width)
+  assert cpu_conv.upsample_output_supported(x, kernel, bias, out_kernel)
+  got = jax.jit(lambda *a: cpu_conv.upsample_output(a[0], a[1], taps, *a[2:], relu))(
+      x, kernel, bias, out_kernel, out_bias)
+  want = numpy_upsample_output(x, kernel, out_width, bias, out_kernel, out_bias, relu)
+  assert got.shape == want.shape
+  # F(4, 3)'s rounding (test_conv_winograd_matches_numpy) through 6 taps and the 1x1 conv.
+  np.testing.assert_allclose(got, want, rtol=0, atol=2e-5 * np.abs(want).max())
+
+
+@needs_kernels
+def test_conv_upsample_output_runs_where_its_tiles_fit(monkeypatch):
+  supported = lambda c=32, d=32, k=(3, 3), rows=6, dtype=jnp.float32: cpu_conv.upsample_output_supported(
+      jnp.zeros((1, rows, 10, c), jnp.float32), jnp.zeros((*k, c, d), dtype), jnp.zeros((d,), jnp.float32),
+      jnp.zeros((d, 2), jnp.float32))
+  assert supported() and supported(c=128, d=128) and supported(c=8, d=16)
+  assert not supported(c=12) and not supported(c=136)  # C: a multiple of 8, at most 128
+  assert not supported(d=24) and not supported(d=8)  # D 8 .. 128 a power of two, 3 D a multiple of 16
+  assert not supported(k=(1, 3)) and not supported(rows=2) and not supported(dtype=jnp.bfloat16)
+  monkeypatch.setattr(cpu_conv, "UPSAMPLE_OUTPUT", False)
+  assert not supported()
+
+
+@needs_kernels
+def test_conv_upsample_output_rejects_taps_outside_the_map():
+  rng = np.random.default_rng(2)
+  x, kernel, bias, out_kernel, out_bias = _last_stage_arguments(rng, (1, 4, 6, 8), 16, 1)
+  taps = output_layers.conv_column_taps(7, 12)  # taps for 7 columns, the map has 6
+  with pytest.raises(Exception, match="msjax_conv_upsample_output: an index is outside y's w S columns"):
+    jax.block_until_ready(cpu_conv.upsample_output(x, kernel, taps, bias, out_kernel, out_bias, True))
+
+
+@needs_kernels
+def test_conv_upsample_output_under_vmap_over_images():
+  rng = np.random.default_rng(3)
+  x, kernel, bias, out_kernel, out_bias = _last_stage_arguments(rng, (3, 2, 7, 9, 8), 16, 2)
+  taps = output_layers.conv_column_taps(9, 17)
+  over_images = jax.jit(jax.vmap(lambda x: cpu_conv.upsample_output(x, kernel, taps, bias, out_kernel, out_bias,
+                                                                   True)))
+  text = over_images.lower(x).compile().as_text()
+  assert text.count('custom_call_target="msjax_conv_upsample_output"') == 1 and "while" not in text
+  want = numpy_upsample_output(x, kernel, 17, bias, out_kernel, out_bias, True)
+  np.testing.assert_allclose(over_images(x), want, rtol=0, atol=2e-5 * np.abs(want).max())
+
+
+@needs_kernels
+@pytest.mark.parametrize("enabled", (True, False))
+def test_output_layers_run_their_last_stage_in_one_kernel(enabled, monkeypatch):
+  """The banded forward's last stage (conv first, ReLU, the 1x1 conv) is one
+  call of msjax_conv_upsample_output where it runs; the values do not depend on it."""
+  monkeypatch.setattr(cpu_conv, "UPSAMPLE_OUTPUT", enabled)
+  rng = np.random.default_rng(7)
+  stages = (output_layers.Stage((10, 12), False), output_layers.Stage((19, 23), True))
+  x = jnp.asarray(rng.normal(size=(2, 5, 6, 16)), jnp.float32)
+  convs = [(jnp.asarray(rng.normal(size=(3, 3, 16, c)) / 12, jnp.float32),
+            jnp.asarray(rng.normal(size=(c,)) * 0.1, jnp.float32)) for c in (16, 32)]
+  outputs = (jnp.asarray(rng.normal(size=(32, 2)), jnp.float32), jnp.asarray(rng.normal(size=(2,)), jnp.float32))
+  run = jax.jit(lambda x: output_layers.output_layers(x, stages, convs, outputs, 700))
+  text = run.lower(x).compile().as_text()
+  assert text.count('custom_call_target="msjax_conv_upsample_output"') == (1 if enabled else 0)
+  # The plain form: each stage's rows upsampled (with the conv's zero rows
+  # around them), then numpy_upsample_output's columns and conv, 1x1 last.
+  want = np.asarray(x, np.float64)
+  for stage, (kernel, bias) in zip(stages, convs):
+    rows = np.pad(_numpy_upsample_rows(want, stage.size[0]), ((0, 0), (1, 1), (0, 0), (0, 0)))
+    want = numpy_upsample_output(rows, kernel, stage.size[1], bias, np.eye(kernel.shape[-1]),
+                                 np.zeros(kernel.shape[-1]), stage.relu)
+  want = want @ np.asarray(outputs[0], np.float64) + np.asarray(outputs[1], np.float64)
+  got = run(x)
+  assert got.shape == want.shape
+  np.testing.assert_allclose(got, want, rtol=0, atol=2e-5 * np.abs(want).max())

@@ -1,5 +1,6 @@
 """The JAX side of `conv_forward_cpu.cc`, `conv_winograd_cpu.cc` and
-`conv_kernel_gradient_cpu.cc`: a stride-1 conv and its kernel gradient on CPU.
+`conv_kernel_gradient_cpu.cc`: a stride-1 conv and its kernel gradient on CPU,
+and a DPT head's last output stage in one pass (`upsample_output`).
 
 `forward(x, kernel, padding)` takes x `[..., H, W, C_in]` and the kernel
 `[kh, kw, C_in, C_out]` (float32) and returns `[..., Ho, Wo, C_out]`, what
@@ -37,6 +38,7 @@ FORWARD = True  # the same for the forward kernel alone
 WINOGRAD = True  # the same for the Winograd form of 3x3 and 3x1 convs (False: the direct forward kernel)
 WINOGRAD_MAX_CHANNELS = 128  # more input channels keep the direct kernel
 WINOGRAD_WIDE = 64  # outputs at least this wide take 4x4 output tiles, narrower ones 2x2
+UPSAMPLE_OUTPUT = True  # the same for `upsample_output` (False: the caller's unfused ops)
 
 # G of F(m x m, 3 x 3), the kernel's transform U = G K G^T (its B^T and A^T
 # are in conv_winograd_cpu.cc), on the same points.
@@ -131,6 +133,42 @@ def forward(x, kernel, padding, tile: int | None = None):
   return _vmappable_forward(out, kernel.shape[-1], top, left)(x, kernel)
 
 
+def upsample_output_supported(x_rows, kernel, bias, out_kernel) -> bool:
+  """Whether `upsample_output` runs: float32, a `[3, kw, C, D]` kernel with
+  C a multiple of 8 and at most `WINOGRAD_MAX_CHANNELS`, D 8, 16, 32, 64 or
+  128 and kw D a multiple of 16, at least one output row, on a CPU backend
+  with the library built."""
+  _, kw, c, d = kernel.shape
+  return (ENABLED and UPSAMPLE_OUTPUT and kernel.shape[0] == 3 and c % 8 == 0 and c <= WINOGRAD_MAX_CHANNELS
+          and (kw * d) % 16 == 0 and d in (8, 16, 32, 64, 128) and x_rows.shape[-3] > 2
+          and all(a.dtype == jnp.float32 for a in (kernel, bias, out_kernel))
+          and _runs(x_rows, (3, 1, c, kw * d), ((0, 0), (0, 0))))
+
+
+def upsample_output(x_rows, kernel, taps, bias, out_kernel, out_bias, relu: bool):
+  """A DPT head's last output stage on a band of rows, in one pass:
+  x_rows `[..., R + 2, w, C]` (the rows already upsampled, with the conv's
+  halo rows) -> `[..., R, W, n]`:
+
+    act(upsample_columns(conv3x3(x_rows)) + bias) @ out_kernel + out_bias,
+
+  the 3x3 kernel `[3, kw, C, D]`, its column padding and the bilinear column
+  upsample given by `taps` (indices, weights `[W, T]` from
+  msjax/models/output_layers.py's `conv_column_taps`: into the conv of the
+  w columns with its kw column taps stacked as channels), act a ReLU if
+  `relu`, `out_kernel` `[D, n]`. The conv runs by F(4, 3) down the rows
+  (`winograd_kernel`); only the n-channel output is written."""
+  library.require()
+  kh, kw, c, d = kernel.shape
+  stacked = jnp.transpose(kernel, (0, 2, 1, 3)).reshape(kh, 1, c, kw * d)  # [i, 1, c, (j, d)]
+  indices, weights = (np.asarray(t) for t in taps)
+  n = out_kernel.shape[-1]
+  out_shape = (*x_rows.shape[:-3], x_rows.shape[-3] - 2, indices.shape[0], n)
+  return _vmappable_upsample_output(out_shape[-3:], bool(relu))(
+      x_rows, winograd_kernel(stacked, 4), jnp.asarray(indices, jnp.int32), jnp.asarray(weights, jnp.float32),
+      bias, out_kernel.T, out_bias)
+
+
 def kernel_gradient(x, dy, kernel_shape: Sequence[int], padding):
   """dK `[kh, kw, C_in, C_out]` float32 of a stride-1 conv with explicit
   padding ((top, bottom), (left, right))."""
@@ -156,6 +194,17 @@ def _forward_ffi(out, c_out, top, left, target, x, kernel):
 def _vmappable_forward(out, c_out, top, left, target="msjax_conv_forward"):
   return batched(functools.partial(_forward_ffi, out, c_out, top, left, target),
                  "... h w c, i j c d -> ... y x d", core_rank=3, shared=(1,))
+
+
+def _upsample_output_ffi(out, relu, x, u, indices, weights, bias, out_kernel, out_bias):
+  call = jax.ffi.ffi_call("msjax_conv_upsample_output", jax.ShapeDtypeStruct((*x.shape[:-3], *out), jnp.float32))
+  return call(x, u, indices, weights, bias, out_kernel, out_bias, relu=relu)
+
+
+@functools.cache
+def _vmappable_upsample_output(out, relu):
+  return batched(functools.partial(_upsample_output_ffi, out, relu),
+                 "... h w c, a j c e, q t, q t, d, n d, n -> ... y q n", core_rank=3, shared=(1, 2, 3, 4, 5, 6))
 
 
 @functools.cache

@@ -171,15 +171,15 @@ void Multiply(const Problem& p, int64_t count, Scratch& s) {
   }
 }
 
-// Tiles first .. first + count - 1 of output tile row `tile_row` of image b:
-// A^T Y A (KW = 3) or A^T Y (KW = 1), the part inside the output.
+// Tiles first .. first + count - 1 of a row of output tiles: A^T Y A (KW = 3)
+// or A^T Y (KW = 1), its first `rows` rows and the columns inside the
+// output, into dst (the row of tiles' first output row, `dst_row` floats a row).
 template <int M, int KW>
-void TransformOutputs(const Problem& p, int64_t b, int64_t tile_row, int64_t first, int64_t count, const Scratch& s) {
+void TransformOutputs(const Problem& p, int64_t rows, int64_t first, int64_t count, const Scratch& s, float* dst,
+                      int64_t dst_row) {
   constexpr int N = Transforms<M>::kN;
   constexpr int NW = KW == 3 ? N : 1, MW = KW == 3 ? M : 1;  // a tile's input and output columns
   const int64_t d_all = p.out_channels, chunk = p.chunk();
-  const int64_t rows = std::min<int64_t>(M, p.out_height - tile_row * M);
-  float* y_tile_row = p.y + (b * p.out_height + tile_row * M) * p.out_width * d_all;
   for (int64_t t = 0; t < count; ++t) {
     const int64_t x0 = (first + t) * MW, cols = std::min<int64_t>(MW, p.out_width - x0);
     for (int64_t d = 0; d < d_all; d += kLanes) {
@@ -195,22 +195,35 @@ void TransformOutputs(const Problem& p, int64_t b, int64_t tile_row, int64_t fir
         for (int i = 0; i < M; ++i) out[i][0] = at_prod[i][0];
       }
       for (int64_t i = 0; i < rows; ++i)
-        for (int64_t j = 0; j < cols; ++j) _mm256_storeu_ps(y_tile_row + (i * p.out_width + x0 + j) * d_all + d, out[i][j]);
+        for (int64_t j = 0; j < cols; ++j) _mm256_storeu_ps(dst + i * dst_row + (x0 + j) * d_all + d, out[i][j]);
     }
   }
 }
 
-template <int M, int KW>
-void TileRow(const Problem& p, int64_t item, Scratch& s) {
+// One row of output tiles (work item `item`: image b, tile row) a chunk of
+// tiles at a time; finish(b, tile_row, rows, first, count) takes each
+// chunk's products.
+template <int M, int KW, typename Finish>
+void TileRow(const Problem& p, int64_t item, Scratch& s, Finish&& finish) {
   const int64_t b = item / p.tiles_high(), tile_row = item % p.tiles_high();
+  const int64_t rows = std::min<int64_t>(M, p.out_height - tile_row * M);
   msjax::CopyPaddedRows(p, p.x, b, tile_row * M, p.n, p.padded_width(), s.rows.data());
   const int64_t chunk = p.chunk(), tiles = p.tiles_wide();
   for (int64_t first = 0; first < tiles; first += chunk) {
     const int64_t count = std::min(chunk, tiles - first);
     TransformInputs<M, KW>(p, first, count, s);
     Multiply(p, count, s);
-    TransformOutputs<M, KW>(p, b, tile_row, first, count, s);
+    finish(b, tile_row, rows, first, count);
   }
+}
+
+template <int M, int KW>
+void ConvTileRow(const Problem& p, int64_t item, Scratch& s) {
+  const int64_t row_floats = p.out_width * p.out_channels;
+  TileRow<M, KW>(p, item, s, [&](int64_t b, int64_t tile_row, int64_t rows, int64_t first, int64_t count) {
+    TransformOutputs<M, KW>(p, rows, first, count, s, p.y + (b * p.out_height + tile_row * M) * row_floats,
+                            row_floats);
+  });
 }
 
 ffi::Error ConvWinograd(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> u, int64_t top,
@@ -238,10 +251,137 @@ ffi::Error ConvWinograd(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buff
   msjax::ParallelFor(pool, p.batch * p.tiles_high(), [&] {
     return [&p, scratch = std::make_shared<Scratch>(p)](int64_t item) {
       if (p.kw == 3) {
-        p.m == 4 ? TileRow<4, 3>(p, item, *scratch) : TileRow<2, 3>(p, item, *scratch);
+        p.m == 4 ? ConvTileRow<4, 3>(p, item, *scratch) : ConvTileRow<2, 3>(p, item, *scratch);
       } else {
-        p.m == 4 ? TileRow<4, 1>(p, item, *scratch) : TileRow<2, 1>(p, item, *scratch);
+        p.m == 4 ? ConvTileRow<4, 1>(p, item, *scratch) : ConvTileRow<2, 1>(p, item, *scratch);
       }
+    };
+  });
+  return ffi::Error::Success();
+}
+
+// The last stage of a DPT head's output layers in one pass
+// (msjax/models/output_layers.py, the forward's conv before the column
+// upsample): the [3, 1] conv with K's column taps stacked as output
+// channels (F(4, 3) down the rows, to y [rows, w, S D]), then per output
+// pixel (row, q) of the W upsampled columns
+//   z = act(bias + sum_t weight[q, t] y_flat[index[q, t]])   (y_flat: y as [rows, w S, D])
+//   out[row, q, k] = out_bias[k] + sum_d z[d] out_kernel[k, d],
+// act a ReLU or none. Only out [..., rows, W, n] (n = 1 or 2 channels)
+// reaches memory: in the unfused form the conv's output (S D = 96 channels
+// at w = 296 columns) and the upsampled map (32 at 518) were each written
+// and read again, ~0.2 s of the 16-head multi_anchor program's ~1.8 s.
+// y of one row of tiles stays in the worker's scratch; an output column is
+// written once the chunks up to the last column it reads are done.
+struct OutputStage {
+  const int32_t* index;      // [W, T]: into y_flat's w S columns
+  const float* weight;       // [W, T]
+  const float* bias;         // [D]
+  const float* out_kernel;   // [n, D]
+  const float* out_bias;     // [n]
+  float* out;                // [..., rows, W, n]
+  int64_t width = 0, taps = 0, channels = 0, outputs = 0;  // W, T, D, n
+  bool relu = false;
+};
+
+constexpr int64_t kMaxStageTaps = 8;  // T
+
+// Output columns q .. of the tile row's `rows` rows while their taps read
+// only y's first `ready` columns; returns the next column. DV = D / 8.
+template <int DV>
+int64_t EmitColumns(const Problem& p, const OutputStage& o, const float* y, int64_t rows, float* out, int64_t q,
+                    int64_t ready) {
+  const int64_t stack = p.out_channels / (DV * kLanes), y_row = p.out_width * p.out_channels;
+  for (; q < o.width; ++q) {
+    const int32_t* index = o.index + q * o.taps;
+    if (*std::max_element(index, index + o.taps) / stack >= ready) break;
+    __m256 weight[kMaxStageTaps];
+    for (int64_t t = 0; t < o.taps; ++t) weight[t] = _mm256_set1_ps(o.weight[q * o.taps + t]);
+    for (int64_t i = 0; i < rows; ++i) {
+      __m256 z[DV];
+      for (int d = 0; d < DV; ++d) z[d] = _mm256_loadu_ps(o.bias + d * kLanes);
+      for (int64_t t = 0; t < o.taps; ++t) {
+        const float* tap = y + i * y_row + index[t] * DV * kLanes;
+        for (int d = 0; d < DV; ++d) z[d] = _mm256_fmadd_ps(weight[t], _mm256_loadu_ps(tap + d * kLanes), z[d]);
+      }
+      if (o.relu) {
+        for (int d = 0; d < DV; ++d) z[d] = _mm256_max_ps(z[d], _mm256_setzero_ps());
+      }
+      float* pixel = out + (i * o.width + q) * o.outputs;
+      for (int64_t k = 0; k < o.outputs; ++k) {
+        __m256 sum = _mm256_mul_ps(z[0], _mm256_loadu_ps(o.out_kernel + k * DV * kLanes));
+        for (int d = 1; d < DV; ++d) {
+          sum = _mm256_fmadd_ps(z[d], _mm256_loadu_ps(o.out_kernel + (k * DV + d) * kLanes), sum);
+        }
+        pixel[k] = o.out_bias[k] + msjax::HorizontalSum(sum);
+      }
+    }
+  }
+  return q;
+}
+
+void OutputStageTileRow(const Problem& p, const OutputStage& o, int64_t item, Scratch& s, std::vector<float>& y) {
+  int64_t q = 0;
+  TileRow<4, 1>(p, item, s, [&](int64_t b, int64_t tile_row, int64_t rows, int64_t first, int64_t count) {
+    TransformOutputs<4, 1>(p, rows, first, count, s, y.data(), p.out_width * p.out_channels);
+    const int64_t ready = first + count;  // y's columns so far: a tile is one column
+    float* out = o.out + (b * p.out_height + tile_row * 4) * o.width * o.outputs;
+    switch (o.channels / kLanes) {
+      case 1: q = EmitColumns<1>(p, o, y.data(), rows, out, q, ready); break;
+      case 2: q = EmitColumns<2>(p, o, y.data(), rows, out, q, ready); break;
+      case 4: q = EmitColumns<4>(p, o, y.data(), rows, out, q, ready); break;
+      case 8: q = EmitColumns<8>(p, o, y.data(), rows, out, q, ready); break;
+      default: q = EmitColumns<16>(p, o, y.data(), rows, out, q, ready); break;
+    }
+  });
+}
+
+ffi::Error ConvUpsampleOutput(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> u,
+                              ffi::Buffer<ffi::S32> index, ffi::Buffer<ffi::F32> weight, ffi::Buffer<ffi::F32> bias,
+                              ffi::Buffer<ffi::F32> out_kernel, ffi::Buffer<ffi::F32> out_bias, bool relu,
+                              ffi::ResultBuffer<ffi::F32> out) {
+  const std::string name = "msjax_conv_upsample_output";
+  const auto xd = x.dimensions(), ud = u.dimensions(), id = index.dimensions(), od = out->dimensions();
+  const auto kd = out_kernel.dimensions();
+  if (ud.size() != 4 || ud[0] != 6 || ud[1] != 1 || id.size() != 2 || weight.dimensions().size() != 2 ||
+      weight.dimensions()[0] != id[0] || weight.dimensions()[1] != id[1] || bias.dimensions().size() != 1 ||
+      kd.size() != 2 || out_bias.dimensions().size() != 1 || kd[0] != out_bias.dimensions()[0] ||
+      kd[1] != bias.dimensions()[0] || xd.size() < 3 || od.size() != xd.size()) {
+    return ffi::Error::InvalidArgument(name + ": takes x [..., R + 2, w, C], U [6, 1, C, S D], index and weight "
+                                       "[W, T], bias [D], out_kernel [n, D], out_bias [n] -> [..., R, W, n]");
+  }
+  OutputStage o;
+  o.width = id[0], o.taps = id[1], o.channels = bias.dimensions()[0], o.outputs = kd[0], o.relu = relu;
+  const size_t rank = xd.size();
+  std::vector<int64_t> conv_out(xd.begin(), xd.end());
+  conv_out[rank - 3] -= 2, conv_out[rank - 1] = ud[3];  // y [..., R, w, S D]
+  Problem p;
+  if (ffi::Error error = msjax::ReadConvShape(xd, conv_out, 3, 1, 0, 0, name, "y", p); error.failure()) return error;
+  for (size_t a = 0; a + 3 < rank; ++a) {
+    if (od[a] != xd[a]) return ffi::Error::InvalidArgument(name + ": x and out differ in a leading axis");
+  }
+  if (od[rank - 3] != p.out_height || od[rank - 2] != o.width || od[rank - 1] != o.outputs || ud[2] != p.channels ||
+      p.channels % kLanes != 0 || p.out_channels % kTileCols != 0 || o.channels % kLanes != 0 ||
+      (o.channels & (o.channels - 1)) != 0 || o.channels < kLanes || o.channels > 16 * kLanes ||
+      p.out_channels % o.channels != 0 || o.taps > kMaxStageTaps) {
+    return ffi::Error::InvalidArgument(name + ": out must be [..., R, W, n], with C a multiple of 8, S D of 16, "
+                                       "D 8, 16, 32, 64 or 128 and at most 8 taps");
+  }
+  const int64_t columns = p.out_width * (p.out_channels / o.channels);
+  const int32_t* index_data = index.typed_data();
+  if (std::any_of(index_data, index_data + o.width * o.taps, [&](int32_t i) { return i < 0 || i >= columns; })) {
+    return ffi::Error::InvalidArgument(name + ": an index is outside y's w S columns");
+  }
+  p.n = 6, p.m = 4;
+  p.x = x.typed_data();
+  p.u = u.typed_data();
+  o.index = index_data, o.weight = weight.typed_data(), o.bias = bias.typed_data();
+  o.out_kernel = out_kernel.typed_data(), o.out_bias = out_bias.typed_data(), o.out = out->typed_data();
+  if (p.batch == 0 || p.out_height == 0 || o.width == 0) return ffi::Error::Success();
+  msjax::ParallelFor(pool, p.batch * p.tiles_high(), [&] {
+    return [&p, &o, scratch = std::make_shared<Scratch>(p),
+            y = std::make_shared<std::vector<float>>(4 * p.out_width * p.out_channels)](int64_t item) {
+      OutputStageTileRow(p, o, item, *scratch, *y);
     };
   });
   return ffi::Error::Success();
@@ -250,3 +390,15 @@ ffi::Error ConvWinograd(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buff
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MsjaxConvWinograd, ConvWinograd, msjax::ConvForwardBinding());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MsjaxConvUpsampleOutput, ConvUpsampleOutput,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Attr<bool>("relu")
+                                  .Ret<ffi::Buffer<ffi::F32>>());

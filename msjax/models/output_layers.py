@@ -33,6 +33,12 @@ channels) runs on the w input columns, and one resampling of 6 taps (2
 interpolation taps for each of the 3 column taps, `conv_column_taps`)
 upsamples and sums. That is w / W of the conv's FLOPs: 0.5 and 0.57 at
 the two stages of a DPT head, 3.8 of a ViT-S head's 22 GFLOP at 518x518.
+On CPU the last stage, conv first, and the 1x1 conv after it are one
+kernel (msjax/kernels/conv.py's `upsample_output`): the conv's 3 D channels
+on the w columns and the upsampled D channels on the W columns stay in the
+worker's cache, and only the n-channel output is written. Unfused, XLA
+wrote and read both again (~45 and ~32 MB a band at batch 8). In the
+16-head multi_anchor program that took 0.963x the time (bench/ab_setting.py).
 The backward recomputes and differentiates the upsample-then-conv form: its
 3x3 kernel gradient has msjax's CPU kernel, the [3, 1] conv's does not (kw
 C_in is not a multiple of 6), and autodiff of the conv-first form was
@@ -52,6 +58,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from msjax.kernels import conv as cpu_conv
 from msjax.models import conv, layers
 
 # One band of the full-resolution map, per image: ~58 rows at 518 (C = 32).
@@ -179,15 +186,34 @@ def _interpolate_rows(x_rows, rows):
   return jnp.einsum("rs,bswc->brwc", rows.astype(x_rows.dtype), x_rows)
 
 
+def _last_stage_xla(x_rows, kernel, taps, bias, out_kernel, out_bias, relu):
+  x_rows = _conv_then_upsample_columns(x_rows, kernel, taps) + bias
+  if relu:
+    x_rows = nn.relu(x_rows)
+  return jnp.einsum("brwc,cn->brwn", x_rows, out_kernel) + out_bias
+
+
+def _last_stage(x_rows, kernel, taps, bias, out_kernel, out_bias, relu):
+  """The last stage, conv first, and the 1x1 output conv: `[B, rows + 2, w, C]`
+  -> `[B, rows, W, n]`, in one pass on CPU (msjax/kernels/conv.py's
+  `upsample_output`: only the n-channel output is written)."""
+  return lax.platform_dependent(
+      x_rows, kernel, bias, out_kernel, out_bias,
+      cpu=lambda *a: cpu_conv.upsample_output(a[0], a[1], taps, *a[2:], relu),
+      default=lambda *a: _last_stage_xla(a[0], a[1], taps, *a[2:], relu))
+
+
 def _band(x_rows, interpolations, weights, stages, column_taps, conv_first):
   """One band: the input's rows `[B, span, w, C]` -> `[B, rows, W, n]`.
   `interpolations[k]`: stage k's rows of the interpolation (`_interpolate_rows`).
   `conv_first[k]`: stage k convolves before its column upsample, with
   `column_taps[k]` from `conv_column_taps` (else layers.linear_taps)."""
   *convs, (out_kernel, out_bias) = weights
-  for stage, interpolation, (kernel, bias), taps, first in zip(stages, interpolations, convs, column_taps,
-                                                                conv_first):
+  for k, (stage, interpolation, (kernel, bias), taps, first) in enumerate(zip(stages, interpolations, convs,
+                                                                               column_taps, conv_first)):
     x_rows = _interpolate_rows(x_rows, interpolation)  # [B, rows + 2, w, C]
+    if first and k == len(stages) - 1 and cpu_conv.upsample_output_supported(x_rows, kernel, bias, out_kernel):
+      return _last_stage(x_rows, kernel, taps, bias, out_kernel, out_bias, stage.relu)
     if first:
       x_rows = _conv_then_upsample_columns(x_rows, kernel, taps)
     else:
