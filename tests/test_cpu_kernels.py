@@ -669,3 +669,69 @@ def test_output_layers_run_their_last_stage_in_one_kernel(enabled, monkeypatch):
   got = run(x)
   assert got.shape == want.shape
   np.testing.assert_allclose(got, want, rtol=0, atol=2e-5 * np.abs(want).max())
+
+
+@needs_kernels
+@pytest.mark.parametrize("relu_input, relu_output, with_residual", [
+    (True, True, False),    # a residual unit's first conv
+    (False, False, True),   # its second, the unit's input added
+    (True, False, True),
+])
+@pytest.mark.parametrize("shape, out_channels", [((2, 9, 70, 16), 16), ((1, 2, 5, 7, 8), 32)])
+def test_conv_winograd_fused_matches_numpy(shape, out_channels, relu_input, relu_output, with_residual):
+  rng = np.random.default_rng(sum(shape) + 2 * relu_input + relu_output)
+  padding = ((1, 1), (1, 1))
+  x = rng.normal(size=shape).astype(np.float32)
+  kernel = rng.normal(size=(3, 3, shape[-1], out_channels)).astype(np.float32)
+  bias = rng.normal(size=out_channels).astype(np.float32)
+  residual = rng.normal(size=(*shape[:-1], out_channels)).astype(np.float32) if with_residual else None
+  assert cpu_conv.fused_supported(x, kernel, padding)
+  got = jax.jit(lambda x, k, b, *r: cpu_conv.fused_forward(x, k, padding, b, *r, relu_input=relu_input,
+                                                           relu_output=relu_output))(
+      x, kernel, bias, *([residual] if with_residual else []))
+  want = numpy_conv(np.maximum(x, 0) if relu_input else x, kernel, padding) + bias
+  if with_residual:
+    want = want + residual
+  if relu_output:
+    want = np.maximum(want, 0)
+  assert got.shape == want.shape
+  np.testing.assert_allclose(got, want, rtol=0, atol=2e-5 * np.abs(want).max())
+
+
+@needs_kernels
+def test_conv_winograd_fused_rejects_what_it_cannot_run():
+  padding = ((1, 1), (1, 1))
+  x, kernel, bias = jnp.ones((1, 8, 8, 12), jnp.float32), jnp.ones((3, 3, 12, 16), jnp.float32), jnp.ones(16)
+  assert not cpu_conv.fused_supported(x, kernel, padding)  # 12 input channels: no Winograd form
+  with pytest.raises(ValueError, match="no fused Winograd form for x"):
+    cpu_conv.fused_forward(x, kernel, padding, bias)
+  x, kernel = jnp.ones((1, 8, 8, 8), jnp.float32), jnp.ones((3, 3, 8, 16), jnp.float32)
+  with pytest.raises(Exception, match="msjax_conv_winograd_fused: the residual must have y's shape"):
+    jax.block_until_ready(cpu_conv.fused_forward(x, kernel, padding, bias, residual=jnp.ones((1, 8, 7, 16))))
+
+
+@needs_kernels
+@pytest.mark.parametrize("fused", (True, False))
+def test_residual_unit_fuses_its_forward_and_keeps_the_plain_gradients(fused, monkeypatch):
+  """The unit's forward is two fused Winograd calls and nothing else on the
+  map where the kernel runs; its values are the plain form's, and so are its
+  gradients (autodiff of the plain form, not of the fused calls)."""
+  monkeypatch.setattr(cpu_conv, "FUSED", fused)
+  from msjax.models import residual_unit
+  rng = np.random.default_rng(8)
+  x = jnp.asarray(rng.normal(size=(2, 9, 70, 16)), jnp.float32)
+  weights = [jnp.asarray(a, jnp.float32) for a in (rng.normal(size=(3, 3, 16, 16)) / 12, rng.normal(size=16) * 0.1,
+                                                     rng.normal(size=(3, 3, 16, 16)) / 12, rng.normal(size=16) * 0.1)]
+  unit = jax.jit(lambda *a: residual_unit.residual_unit(*a))  # a fresh trace: FUSED is read when traced
+  text = unit.lower(x, *weights).compile().as_text()
+  assert text.count('custom_call_target="msjax_conv_winograd_fused"') == (2 if fused else 0)
+  assert text.count('custom_call_target="msjax_conv_winograd"') == (0 if fused else 2)
+  # float64 NumPy: relu, conv, bias, relu, conv, bias, + x.
+  k1, b1, k2, b2 = (np.asarray(w, np.float64) for w in weights)
+  hidden = np.maximum(numpy_conv(np.maximum(np.asarray(x, np.float64), 0), k1, ((1, 1), (1, 1))) + b1, 0)
+  want = numpy_conv(hidden, k2, ((1, 1), (1, 1))) + b2 + np.asarray(x, np.float64)
+  np.testing.assert_allclose(unit(x, *weights), want, rtol=0, atol=2e-5 * np.abs(want).max())
+  loss = lambda f: jax.jit(jax.grad(lambda *a: jnp.sum(f(*a) ** 2), argnums=tuple(range(5))))
+  got, plain = loss(residual_unit.residual_unit)(x, *weights), loss(residual_unit.plain)(x, *weights)
+  for a, b in zip(got, plain):
+    np.testing.assert_array_equal(a, b)

@@ -39,6 +39,7 @@ WINOGRAD = True  # the same for the Winograd form of 3x3 and 3x1 convs (False: t
 WINOGRAD_MAX_CHANNELS = 128  # more input channels keep the direct kernel
 WINOGRAD_WIDE = 64  # outputs at least this wide take 4x4 output tiles, narrower ones 2x2
 UPSAMPLE_OUTPUT = True  # the same for `upsample_output` (False: the caller's unfused ops)
+FUSED = True  # the same for `fused_forward`
 
 # G of F(m x m, 3 x 3), the kernel's transform U = G K G^T (its B^T and A^T
 # are in conv_winograd_cpu.cc), on the same points.
@@ -133,6 +134,26 @@ def forward(x, kernel, padding, tile: int | None = None):
   return _vmappable_forward(out, kernel.shape[-1], top, left)(x, kernel)
 
 
+def fused_supported(x, kernel, padding) -> bool:
+  """Whether `fused_forward` runs: where `forward` would run the Winograd form."""
+  return FUSED and winograd_tile(x, kernel, padding) > 0
+
+
+def fused_forward(x, kernel, padding, bias, residual=None, relu_input: bool = False, relu_output: bool = False):
+  """act(conv(x') + bias (+ residual)) in one pass: `forward`'s Winograd conv
+  of x' = max(x, 0) if `relu_input` else x, the bias `[C_out]` and the
+  residual (y's shape) added and a ReLU applied (if `relu_output`) as each
+  value is stored. Where `fused_supported`."""
+  library.require()
+  if not fused_supported(x, kernel, padding):
+    raise ValueError(f"conv: no fused Winograd form for x {x.shape}, kernel {kernel.shape}, padding {padding}")
+  (top, bottom), (left, right) = ((int(a), int(b)) for a, b in padding)
+  out = (x.shape[-3] + top + bottom - 2, x.shape[-2] + left + right - kernel.shape[1] + 1)
+  u = winograd_kernel(kernel, winograd_tile(x, kernel, padding))
+  call = _vmappable_fused(out, kernel.shape[-1], top, left, bool(relu_input), bool(relu_output), residual is not None)
+  return call(x, u, bias) if residual is None else call(x, u, bias, residual)
+
+
 def upsample_output_supported(x_rows, kernel, bias, out_kernel) -> bool:
   """Whether `upsample_output` runs: float32, a `[3, kw, C, D]` kernel with
   C a multiple of 8 and at most `WINOGRAD_MAX_CHANNELS`, D 8, 16, 32, 64 or
@@ -194,6 +215,19 @@ def _forward_ffi(out, c_out, top, left, target, x, kernel):
 def _vmappable_forward(out, c_out, top, left, target="msjax_conv_forward"):
   return batched(functools.partial(_forward_ffi, out, c_out, top, left, target),
                  "... h w c, i j c d -> ... y x d", core_rank=3, shared=(1,))
+
+
+def _fused_ffi(out, c_out, top, left, relu_input, relu_output, x, u, bias, *residual):
+  call = jax.ffi.ffi_call("msjax_conv_winograd_fused", jax.ShapeDtypeStruct((*x.shape[:-3], *out, c_out), jnp.float32))
+  return call(x, u, bias, *residual, top=np.int64(top), left=np.int64(left), relu_input=relu_input,
+              relu_output=relu_output)
+
+
+@functools.cache
+def _vmappable_fused(out, c_out, top, left, relu_input, relu_output, with_residual):
+  rule = "... h w c, i j c d, d" + (", ... y x d" if with_residual else "") + " -> ... y x d"
+  return batched(functools.partial(_fused_ffi, out, c_out, top, left, relu_input, relu_output), rule,
+                 core_rank=3, shared=(1, 2))
 
 
 def _upsample_output_ffi(out, relu, x, u, indices, weights, bias, out_kernel, out_bias):

@@ -36,6 +36,7 @@
 #include <algorithm>
 #include <cstdint>
 #include <memory>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -105,6 +106,7 @@ struct Problem : msjax::ConvShape {
   const float *x, *u;
   float* y;
   int64_t m = 0, n = 0;
+  bool relu_input = false;  // the conv of max(x, 0)
   int64_t tile_width() const { return kw == 3 ? m : 1; }      // output columns per tile
   int64_t points() const { return kw == 3 ? n * n : n; }      // of a tile's transform
   int64_t tiles_wide() const { return (out_width + tile_width() - 1) / tile_width(); }
@@ -171,12 +173,21 @@ void Multiply(const Problem& p, int64_t count, Scratch& s) {
   }
 }
 
+// What is done to each output value before it is stored: + bias[d], +
+// residual (laid out as the output), then a ReLU; each where given.
+struct Epilogue {
+  const float* bias = nullptr;      // [D]
+  const float* residual = nullptr;  // at the row of tiles' first output row
+  bool relu = false;
+};
+
 // Tiles first .. first + count - 1 of a row of output tiles: A^T Y A (KW = 3)
 // or A^T Y (KW = 1), its first `rows` rows and the columns inside the
-// output, into dst (the row of tiles' first output row, `dst_row` floats a row).
+// output, into dst (the row of tiles' first output row, `dst_row` floats a
+// row), through the epilogue e.
 template <int M, int KW>
 void TransformOutputs(const Problem& p, int64_t rows, int64_t first, int64_t count, const Scratch& s, float* dst,
-                      int64_t dst_row) {
+                      int64_t dst_row, const Epilogue& e = {}) {
   constexpr int N = Transforms<M>::kN;
   constexpr int NW = KW == 3 ? N : 1, MW = KW == 3 ? M : 1;  // a tile's input and output columns
   const int64_t d_all = p.out_channels, chunk = p.chunk();
@@ -194,8 +205,15 @@ void TransformOutputs(const Problem& p, int64_t rows, int64_t first, int64_t cou
       } else {
         for (int i = 0; i < M; ++i) out[i][0] = at_prod[i][0];
       }
+      const __m256 bias = e.bias ? _mm256_loadu_ps(e.bias + d) : _mm256_setzero_ps();
       for (int64_t i = 0; i < rows; ++i)
-        for (int64_t j = 0; j < cols; ++j) _mm256_storeu_ps(dst + i * dst_row + (x0 + j) * d_all + d, out[i][j]);
+        for (int64_t j = 0; j < cols; ++j) {
+          const int64_t at = i * dst_row + (x0 + j) * d_all + d;
+          __m256 v = e.bias ? _mm256_add_ps(out[i][j], bias) : out[i][j];
+          if (e.residual) v = _mm256_add_ps(v, _mm256_loadu_ps(e.residual + at));
+          if (e.relu) v = _mm256_max_ps(v, _mm256_setzero_ps());
+          _mm256_storeu_ps(dst + at, v);
+        }
     }
   }
 }
@@ -208,6 +226,12 @@ void TileRow(const Problem& p, int64_t item, Scratch& s, Finish&& finish) {
   const int64_t b = item / p.tiles_high(), tile_row = item % p.tiles_high();
   const int64_t rows = std::min<int64_t>(M, p.out_height - tile_row * M);
   msjax::CopyPaddedRows(p, p.x, b, tile_row * M, p.n, p.padded_width(), s.rows.data());
+  if (p.relu_input) {  // the padding stays 0
+    const int64_t floats = p.n * p.padded_width() * p.channels;
+    for (int64_t i = 0; i < floats; i += kLanes) {
+      _mm256_storeu_ps(s.rows.data() + i, _mm256_max_ps(_mm256_loadu_ps(s.rows.data() + i), _mm256_setzero_ps()));
+    }
+  }
   const int64_t chunk = p.chunk(), tiles = p.tiles_wide();
   for (int64_t first = 0; first < tiles; first += chunk) {
     const int64_t count = std::min(chunk, tiles - first);
@@ -217,23 +241,24 @@ void TileRow(const Problem& p, int64_t item, Scratch& s, Finish&& finish) {
   }
 }
 
+// `residual` (nullable) is laid out as y.
 template <int M, int KW>
-void ConvTileRow(const Problem& p, int64_t item, Scratch& s) {
+void ConvTileRow(const Problem& p, int64_t item, Scratch& s, Epilogue e, const float* residual) {
   const int64_t row_floats = p.out_width * p.out_channels;
   TileRow<M, KW>(p, item, s, [&](int64_t b, int64_t tile_row, int64_t rows, int64_t first, int64_t count) {
-    TransformOutputs<M, KW>(p, rows, first, count, s, p.y + (b * p.out_height + tile_row * M) * row_floats,
-                            row_floats);
+    const int64_t at = (b * p.out_height + tile_row * M) * row_floats;
+    if (residual) e.residual = residual + at;
+    TransformOutputs<M, KW>(p, rows, first, count, s, p.y + at, row_floats, e);
   });
 }
 
-ffi::Error ConvWinograd(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> u, int64_t top,
-                        int64_t left, ffi::ResultBuffer<ffi::F32> y) {
+ffi::Error RunWinograd(ffi::ThreadPool& pool, ffi::Buffer<ffi::F32>& x, ffi::Buffer<ffi::F32>& u, int64_t top,
+                       int64_t left, ffi::ResultBuffer<ffi::F32>& y, const std::string& name, Problem& p,
+                       const Epilogue& e, const float* residual) {
   const auto ud = u.dimensions();
-  const std::string name = "msjax_conv_winograd";
   if (ud.size() != 4 || (ud[1] != ud[0] && ud[1] != 1) || (ud[0] != 4 && ud[0] != 6)) {
     return ffi::Error::InvalidArgument(name + ": the transformed kernel must be [n, n or 1, C_in, C_out], n 4 or 6");
   }
-  Problem p;
   const int64_t kw = ud[1] == 1 ? 1 : 3;
   if (ffi::Error error = msjax::ReadConvShape(x.dimensions(), y->dimensions(), 3, kw, top, left, name, "y", p);
       error.failure()) {
@@ -249,15 +274,44 @@ ffi::Error ConvWinograd(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buff
   p.y = y->typed_data();
   if (p.batch == 0 || p.out_height == 0 || p.out_width == 0) return ffi::Error::Success();
   msjax::ParallelFor(pool, p.batch * p.tiles_high(), [&] {
-    return [&p, scratch = std::make_shared<Scratch>(p)](int64_t item) {
+    return [&p, &e, residual, scratch = std::make_shared<Scratch>(p)](int64_t item) {
       if (p.kw == 3) {
-        p.m == 4 ? ConvTileRow<4, 3>(p, item, *scratch) : ConvTileRow<2, 3>(p, item, *scratch);
+        p.m == 4 ? ConvTileRow<4, 3>(p, item, *scratch, e, residual)
+                 : ConvTileRow<2, 3>(p, item, *scratch, e, residual);
       } else {
-        p.m == 4 ? ConvTileRow<4, 1>(p, item, *scratch) : ConvTileRow<2, 1>(p, item, *scratch);
+        p.m == 4 ? ConvTileRow<4, 1>(p, item, *scratch, e, residual)
+                 : ConvTileRow<2, 1>(p, item, *scratch, e, residual);
       }
     };
   });
   return ffi::Error::Success();
+}
+
+ffi::Error ConvWinograd(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> u, int64_t top,
+                        int64_t left, ffi::ResultBuffer<ffi::F32> y) {
+  Problem p;
+  return RunWinograd(pool, x, u, top, left, y, "msjax_conv_winograd", p, Epilogue{}, nullptr);
+}
+
+// y = act(conv(x or max(x, 0)) + bias (+ residual)): a DPT residual conv
+// unit's two convs with the ReLUs, biases and the residual sum that XLA ran
+// as passes of their own over the maps (msjax/models/residual_unit.py).
+ffi::Error ConvWinogradFused(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> u,
+                             ffi::Buffer<ffi::F32> bias, std::optional<ffi::Buffer<ffi::F32>> residual, int64_t top,
+                             int64_t left, bool relu_input, bool relu_output, ffi::ResultBuffer<ffi::F32> y) {
+  const std::string name = "msjax_conv_winograd_fused";
+  const auto yd = y->dimensions();
+  if (bias.dimensions().size() != 1 || yd.size() == 0 || bias.dimensions()[0] != yd[yd.size() - 1]) {
+    return ffi::Error::InvalidArgument(name + ": bias must be [C_out]");
+  }
+  if (residual && !std::equal(yd.begin(), yd.end(), residual->dimensions().begin(), residual->dimensions().end())) {
+    return ffi::Error::InvalidArgument(name + ": the residual must have y's shape");
+  }
+  Problem p;
+  p.relu_input = relu_input;
+  Epilogue e;
+  e.bias = bias.typed_data(), e.relu = relu_output;
+  return RunWinograd(pool, x, u, top, left, y, name, p, e, residual ? residual->typed_data() : nullptr);
 }
 
 // The last stage of a DPT head's output layers in one pass
@@ -390,6 +444,18 @@ ffi::Error ConvUpsampleOutput(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MsjaxConvWinograd, ConvWinograd, msjax::ConvForwardBinding());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MsjaxConvWinogradFused, ConvWinogradFused,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .OptionalArg<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int64_t>("top")
+                                  .Attr<int64_t>("left")
+                                  .Attr<bool>("relu_input")
+                                  .Attr<bool>("relu_output")
+                                  .Ret<ffi::Buffer<ffi::F32>>());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MsjaxConvUpsampleOutput, ConvUpsampleOutput,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()

@@ -33,6 +33,7 @@ TARGETS = {"msjax_token_attention_forward": "MsjaxTokenAttentionForward",
            "msjax_token_attention_backward": "MsjaxTokenAttentionBackward",
            "msjax_conv_forward": "MsjaxConvForward",
            "msjax_conv_winograd": "MsjaxConvWinograd",
+           "msjax_conv_winograd_fused": "MsjaxConvWinogradFused",
            "msjax_conv_upsample_output": "MsjaxConvUpsampleOutput",
            "msjax_conv_kernel_gradient": "MsjaxConvKernelGradient"}
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-mavx2", "-mfma")

@@ -13,7 +13,7 @@ from typing import Any, Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
-from msjax.models import anchor_term, conv, layers, output_layers
+from msjax.models import anchor_term, conv, layers, output_layers, residual_unit
 from msjax.models.vit import PATCH
 
 HIDDEN_FEATURES = 32  # DAv2's head_features_2: width of the last hidden layer
@@ -57,6 +57,9 @@ class ResidualConvUnit(nn.Module):
   @nn.compact
   def __call__(self, x):
     c = x.shape[-1]
+    if self.dtype == jnp.float32 and x.dtype == jnp.float32:  # conv.Conv's parameters, one fused unit
+      weights = [conv.ConvWeights(c, (3, 3), name=name)(c) for name in ("conv1", "conv2")]
+      return residual_unit.residual_unit(x, *weights[0], *weights[1])
     out = conv3x3(c, "conv1", self.dtype)(nn.relu(x))
     out = conv3x3(c, "conv2", self.dtype)(nn.relu(out))
     return out + x

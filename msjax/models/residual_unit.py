@@ -1,0 +1,60 @@
+"""DAv2's residual conv unit: relu, conv, relu, conv, plus the input.
+
+  unit(x) = conv2(relu(conv1(relu(x)) + b1)) + b2 + x    (3x3 convs, padding 1)
+
+On CPU, where msjax's Winograd kernel runs the convs
+(msjax/kernels/conv.py's `fused_forward`), the ReLUs, biases and the sum
+run inside the two convs: the first ReLU as the conv copies its input rows,
+the rest as it stores each output. XLA ran each as a pass of its own over
+the map, reading and writing `[8, 148, 148, 64]` (45 MB) in the 16-head
+multi_anchor program's largest fusion blocks.
+
+Only the forward is fused. Under a gradient the unit is the plain form
+above, and its gradients are autodiff's of that form (msjax/models/conv.py's
+conv2d): the same ops as before, at the same cost.
+"""
+
+from __future__ import annotations
+
+import jax
+from jax import lax
+
+from msjax.kernels import conv as cpu_conv
+from msjax.models import conv
+
+PAD = ((1, 1), (1, 1))
+
+
+def plain(x, k1, b1, k2, b2):
+  """The unit as separate ops: x `[B, H, W, C]`, kernels `[3, 3, C, C]`, biases `[C]`."""
+  out = conv.conv2d(jax.nn.relu(x), k1, PAD) + b1
+  out = conv.conv2d(jax.nn.relu(out), k2, PAD) + b2
+  return out + x
+
+
+def _fused(x, k1, b1, k2, b2):
+  hidden = cpu_conv.fused_forward(x, k1, PAD, b1, relu_input=True, relu_output=True)
+  return cpu_conv.fused_forward(hidden, k2, PAD, b2, residual=x)
+
+
+@jax.custom_vjp
+def _unit(x, k1, b1, k2, b2):
+  return lax.platform_dependent(x, k1, b1, k2, b2, cpu=_fused, default=plain)
+
+
+def _unit_fwd(*args):
+  return jax.vjp(plain, *args)  # the residuals: plain's own
+
+
+def _unit_bwd(plain_vjp, d_out):
+  return plain_vjp(d_out)
+
+
+_unit.defvjp(_unit_fwd, _unit_bwd)
+
+
+def residual_unit(x, k1, b1, k2, b2):
+  """`plain(...)`'s values; its forward fused on CPU where the kernel runs."""
+  if cpu_conv.fused_supported(x, k1, PAD) and all(a.dtype == x.dtype for a in (k1, b1, k2, b2)):
+    return _unit(x, k1, b1, k2, b2)
+  return plain(x, k1, b1, k2, b2)
