@@ -537,7 +537,7 @@ def test_kernel_gradients_are_bit_exact_from_call_to_call():
   out, log_sum_exp = cpu_attention.token_attention_forward(qkv, 1)
   attention_gradient = jax.jit(lambda *a: cpu_attention.token_attention_backward(*a, 1))
   taps = output_layers.conv_column_taps(40, 71)
-  last_stage = jax.jit(lambda x, k, *w: cpu_conv.upsample_output(x, k, taps, *w, True))
+  last_stage = jax.jit(lambda x, k, b, *w: cpu_conv.upsample_output(x, None, k, taps, b, w, True))
   stage_weights = (kernel, *(rng.normal(size=s).astype(np.float32) for s in ((16,), (16, 2), (2,))))
   for gradient, args in ((conv_gradient, (x, dy)), (conv_forward, (x, kernel)), (conv_winograd[2], (x, kernel)),
                          (conv_winograd[4], (x, kernel)), (last_stage, (x, *stage_weights)),
@@ -594,15 +594,29 @@ def _last_stage_arguments(rng, shape, out_channels, outputs):
     ((2, 3, 6, 20, 16), 37, 32, 2, True),     # two leading axes
     ((1, 6, 60, 32), 103, 32, 2, True),       # a DPT head's channels; 60 columns: two chunks of tiles
     ((1, 4, 12, 16), 12, 64, 1, True),        # columns kept (W = w)
+    ((2, 7, 9, 16), 17, 16, 0, False),        # no 1x1 conv after it: the stage before the last
 ])
-def test_conv_upsample_output_matches_numpy(shape, out_width, out_channels, outputs, relu):
+@pytest.mark.parametrize("interpolate_rows", (False, True))
+def test_conv_upsample_output_matches_numpy(shape, out_width, out_channels, outputs, relu, interpolate_rows):
+  """x holds the conv's rows, or they are interpolated from x's (2 taps a
+  row, zero weights at the top and bottom: the conv's zero padding)."""
   rng = np.random.default_rng(sum(shape) + out_width)
-  x, kernel, bias, out_kernel, out_bias = _last_stage_arguments(rng, shape, out_channels, outputs)
+  x, kernel, bias, out_kernel, out_bias = _last_stage_arguments(rng, shape, out_channels, max(outputs, 1))
+  rows, conv_rows = None, x
+  if interpolate_rows:
+    count = shape[-3] + 3  # conv input rows from x's shape[-3]
+    row_indices = rng.integers(0, shape[-3], size=(count, 2)).astype(np.int32)
+    row_weights = rng.uniform(size=(count, 2)).astype(np.float32)
+    row_weights[[0, -1]] = 0
+    rows = (row_indices, row_weights)
+    conv_rows = (np.take(x.astype(np.float64), row_indices[:, 0], -3) * row_weights[:, :1, None]
+                 + np.take(x.astype(np.float64), row_indices[:, 1], -3) * row_weights[:, 1:, None])
   taps = output_layers.conv_column_taps(shape[-2], out_width)
-  assert cpu_conv.upsample_output_supported(x, kernel, bias, out_kernel)
-  got = jax.jit(lambda *a: cpu_conv.upsample_output(a[0], a[1], taps, *a[2:], relu))(
-      x, kernel, bias, out_kernel, out_bias)
-  want = numpy_upsample_output(x, kernel, out_width, bias, out_kernel, out_bias, relu)
+  weights = None if outputs == 0 else (out_kernel, out_bias)
+  assert cpu_conv.upsample_output_supported(x, kernel, bias, None if outputs == 0 else out_kernel)
+  got = jax.jit(lambda x, k, b, w: cpu_conv.upsample_output(x, rows, k, taps, b, w, relu))(x, kernel, bias, weights)
+  want = numpy_upsample_output(conv_rows, kernel, out_width, bias, *(
+      (np.eye(out_channels), np.zeros(out_channels)) if outputs == 0 else (out_kernel, out_bias)), relu)
   assert got.shape == want.shape
   # F(4, 3)'s rounding (test_conv_winograd_matches_numpy) through 6 taps and the 1x1 conv.
   np.testing.assert_allclose(got, want, rtol=0, atol=2e-5 * np.abs(want).max())
@@ -610,13 +624,13 @@ def test_conv_upsample_output_matches_numpy(shape, out_width, out_channels, outp
 
 @needs_kernels
 def test_conv_upsample_output_runs_where_its_tiles_fit(monkeypatch):
-  supported = lambda c=32, d=32, k=(3, 3), rows=6, dtype=jnp.float32: cpu_conv.upsample_output_supported(
-      jnp.zeros((1, rows, 10, c), jnp.float32), jnp.zeros((*k, c, d), dtype), jnp.zeros((d,), jnp.float32),
+  supported = lambda c=32, d=32, k=(3, 3), dtype=jnp.float32: cpu_conv.upsample_output_supported(
+      jnp.zeros((1, 6, 10, c), jnp.float32), jnp.zeros((*k, c, d), dtype), jnp.zeros((d,), jnp.float32),
       jnp.zeros((d, 2), jnp.float32))
   assert supported() and supported(c=128, d=128) and supported(c=8, d=16)
   assert not supported(c=12) and not supported(c=136)  # C: a multiple of 8, at most 128
   assert not supported(d=24) and not supported(d=8)  # D 8 .. 128 a power of two, 3 D a multiple of 16
-  assert not supported(k=(1, 3)) and not supported(rows=2) and not supported(dtype=jnp.bfloat16)
+  assert not supported(k=(1, 3)) and not supported(dtype=jnp.bfloat16)
   monkeypatch.setattr(cpu_conv, "UPSAMPLE_OUTPUT", False)
   assert not supported()
 
@@ -627,7 +641,13 @@ def test_conv_upsample_output_rejects_taps_outside_the_map():
   x, kernel, bias, out_kernel, out_bias = _last_stage_arguments(rng, (1, 4, 6, 8), 16, 1)
   taps = output_layers.conv_column_taps(7, 12)  # taps for 7 columns, the map has 6
   with pytest.raises(Exception, match="msjax_conv_upsample_output: an index is outside y's w S columns"):
-    jax.block_until_ready(cpu_conv.upsample_output(x, kernel, taps, bias, out_kernel, out_bias, True))
+    jax.block_until_ready(cpu_conv.upsample_output(x, None, kernel, taps, bias, (out_kernel, out_bias), True))
+  rows = (np.array([[0, 1], [2, 4], [3, 3]], np.int32), np.ones((3, 2), np.float32))  # x has 4 rows
+  with pytest.raises(Exception, match="msjax_conv_upsample_output: a row index is outside x's rows"):
+    jax.block_until_ready(cpu_conv.upsample_output(x, rows, kernel, output_layers.conv_column_taps(6, 9), bias,
+                                                   None, True))
+  with pytest.raises(ValueError, match="2 conv input rows give no output row"):
+    cpu_conv.upsample_output(x[:, :2], None, kernel, output_layers.conv_column_taps(6, 9), bias, None, True)
 
 
 @needs_kernels
@@ -635,8 +655,8 @@ def test_conv_upsample_output_under_vmap_over_images():
   rng = np.random.default_rng(3)
   x, kernel, bias, out_kernel, out_bias = _last_stage_arguments(rng, (3, 2, 7, 9, 8), 16, 2)
   taps = output_layers.conv_column_taps(9, 17)
-  over_images = jax.jit(jax.vmap(lambda x: cpu_conv.upsample_output(x, kernel, taps, bias, out_kernel, out_bias,
-                                                                   True)))
+  over_images = jax.jit(jax.vmap(lambda x: cpu_conv.upsample_output(x, None, kernel, taps, bias,
+                                                                   (out_kernel, out_bias), True)))
   text = over_images.lower(x).compile().as_text()
   assert text.count('custom_call_target="msjax_conv_upsample_output"') == 1 and "while" not in text
   want = numpy_upsample_output(x, kernel, 17, bias, out_kernel, out_bias, True)
@@ -646,8 +666,9 @@ def test_conv_upsample_output_under_vmap_over_images():
 @needs_kernels
 @pytest.mark.parametrize("enabled", (True, False))
 def test_output_layers_run_their_last_stage_in_one_kernel(enabled, monkeypatch):
-  """The banded forward's last stage (conv first, ReLU, the 1x1 conv) is one
-  call of msjax_conv_upsample_output where it runs; the values do not depend on it."""
+  """Each of the banded forward's conv-first stages (and the 1x1 conv after
+  the last) is one call of msjax_conv_upsample_output where it runs; the
+  values do not depend on it."""
   monkeypatch.setattr(cpu_conv, "UPSAMPLE_OUTPUT", enabled)
   rng = np.random.default_rng(7)
   stages = (output_layers.Stage((10, 12), False), output_layers.Stage((19, 23), True))
@@ -657,7 +678,7 @@ def test_output_layers_run_their_last_stage_in_one_kernel(enabled, monkeypatch):
   outputs = (jnp.asarray(rng.normal(size=(32, 2)), jnp.float32), jnp.asarray(rng.normal(size=(2,)), jnp.float32))
   run = jax.jit(lambda x: output_layers.output_layers(x, stages, convs, outputs, 700))
   text = run.lower(x).compile().as_text()
-  assert text.count('custom_call_target="msjax_conv_upsample_output"') == (1 if enabled else 0)
+  assert text.count('custom_call_target="msjax_conv_upsample_output"') == (2 if enabled else 0)
   # The plain form: each stage's rows upsampled (with the conv's zero rows
   # around them), then numpy_upsample_output's columns and conv, 1x1 last.
   want = np.asarray(x, np.float64)

@@ -154,40 +154,48 @@ def fused_forward(x, kernel, padding, bias, residual=None, relu_input: bool = Fa
   return call(x, u, bias) if residual is None else call(x, u, bias, residual)
 
 
-def upsample_output_supported(x_rows, kernel, bias, out_kernel) -> bool:
+def upsample_output_supported(x, kernel, bias, out_kernel=None) -> bool:
   """Whether `upsample_output` runs: float32, a `[3, kw, C, D]` kernel with
   C a multiple of 8 and at most `WINOGRAD_MAX_CHANNELS`, D 8, 16, 32, 64 or
-  128 and kw D a multiple of 16, at least one output row, on a CPU backend
-  with the library built."""
+  128 and kw D a multiple of 16, on a CPU backend with the library built."""
   _, kw, c, d = kernel.shape
+  weights = (kernel, bias) if out_kernel is None else (kernel, bias, out_kernel)
   return (ENABLED and UPSAMPLE_OUTPUT and kernel.shape[0] == 3 and c % 8 == 0 and c <= WINOGRAD_MAX_CHANNELS
-          and (kw * d) % 16 == 0 and d in (8, 16, 32, 64, 128) and x_rows.shape[-3] > 2
-          and all(a.dtype == jnp.float32 for a in (kernel, bias, out_kernel))
-          and _runs(x_rows, (3, 1, c, kw * d), ((0, 0), (0, 0))))
+          and (kw * d) % 16 == 0 and d in (8, 16, 32, 64, 128) and all(a.dtype == jnp.float32 for a in weights)
+          and _runs(x, (3, 1, c, kw * d), ((0, 0), (0, 0))))
 
 
-def upsample_output(x_rows, kernel, taps, bias, out_kernel, out_bias, relu: bool):
-  """A DPT head's last output stage on a band of rows, in one pass:
-  x_rows `[..., R + 2, w, C]` (the rows already upsampled, with the conv's
-  halo rows) -> `[..., R, W, n]`:
+def upsample_output(x, rows, kernel, taps, bias, outputs, relu: bool):
+  """A stage of a DPT head's output layers on a band of rows, in one pass:
+  x `[..., h, w, C]` -> `[..., R, W, n]` (or `[..., R, W, D]`):
 
-    act(upsample_columns(conv3x3(x_rows)) + bias) @ out_kernel + out_bias,
+    act(upsample_columns(conv3x3(upsample_rows(x))) + bias) @ out_kernel + out_bias
 
-  the 3x3 kernel `[3, kw, C, D]`, its column padding and the bilinear column
-  upsample given by `taps` (indices, weights `[W, T]` from
-  msjax/models/output_layers.py's `conv_column_taps`: into the conv of the
-  w columns with its kw column taps stacked as channels), act a ReLU if
-  `relu`, `out_kernel` `[D, n]`. The conv runs by F(4, 3) down the rows
-  (`winograd_kernel`); only the n-channel output is written."""
+  `rows` (indices, weights `[R + 2, 2]`, into x's h rows) interpolate the
+  conv's R + 2 input rows (its halo rows included, zero weights for its
+  zero padding); None: x holds them (h = R + 2). The 3x3 kernel `[3, kw, C,
+  D]`, its column padding and the bilinear column upsample are given by
+  `taps` (indices, weights `[W, T]` from msjax/models/output_layers.py's
+  `conv_column_taps`: into the conv of the w columns with its kw column taps
+  stacked as channels); act is a ReLU if `relu`. `outputs` (out_kernel `[D,
+  n]`, out_bias `[n]`): the 1x1 conv after the last stage; None for a stage
+  before it. The conv runs by F(4, 3) down the rows (`winograd_kernel`);
+  only the output is written."""
   library.require()
   kh, kw, c, d = kernel.shape
+  if rows is None:
+    count = x.shape[-3]
+    rows = (np.repeat(np.arange(count, dtype=np.int32)[:, None], 2, 1), np.array([[1, 0]] * count, np.float32))
+  row_indices, row_weights = jnp.asarray(rows[0], jnp.int32), jnp.asarray(rows[1], jnp.float32)
+  if row_indices.shape[0] < 3:
+    raise ValueError(f"upsample_output: {row_indices.shape[0]} conv input rows give no output row")
   stacked = jnp.transpose(kernel, (0, 2, 1, 3)).reshape(kh, 1, c, kw * d)  # [i, 1, c, (j, d)]
   indices, weights = (np.asarray(t) for t in taps)
-  n = out_kernel.shape[-1]
-  out_shape = (*x_rows.shape[:-3], x_rows.shape[-3] - 2, indices.shape[0], n)
-  return _vmappable_upsample_output(out_shape[-3:], bool(relu))(
-      x_rows, winograd_kernel(stacked, 4), jnp.asarray(indices, jnp.int32), jnp.asarray(weights, jnp.float32),
-      bias, out_kernel.T, out_bias)
+  out_kernel, out_bias = (jnp.zeros((d, 0), jnp.float32), jnp.zeros((0,), jnp.float32)) if outputs is None else outputs
+  out_shape = (row_indices.shape[0] - 2, indices.shape[0], out_kernel.shape[-1] or d)
+  return _vmappable_upsample_output(out_shape, bool(relu), outputs is not None)(
+      x, row_indices, row_weights, winograd_kernel(stacked, 4), jnp.asarray(indices, jnp.int32),
+      jnp.asarray(weights, jnp.float32), bias, out_kernel.T, out_bias)
 
 
 def kernel_gradient(x, dy, kernel_shape: Sequence[int], padding):
@@ -230,15 +238,15 @@ def _vmappable_fused(out, c_out, top, left, relu_input, relu_output, with_residu
                  core_rank=3, shared=(1, 2))
 
 
-def _upsample_output_ffi(out, relu, x, u, indices, weights, bias, out_kernel, out_bias):
+def _upsample_output_ffi(out, relu, x, *args):
   call = jax.ffi.ffi_call("msjax_conv_upsample_output", jax.ShapeDtypeStruct((*x.shape[:-3], *out), jnp.float32))
-  return call(x, u, indices, weights, bias, out_kernel, out_bias, relu=relu)
+  return call(x, *args, relu=relu)
 
 
 @functools.cache
-def _vmappable_upsample_output(out, relu):
-  return batched(functools.partial(_upsample_output_ffi, out, relu),
-                 "... h w c, a j c e, q t, q t, d, n d, n -> ... y q n", core_rank=3, shared=(1, 2, 3, 4, 5, 6))
+def _vmappable_upsample_output(out, relu, project):
+  rule = "... h w c, g t, g t, a j c e, q s, q s, d, n d, n -> ... y q " + ("n" if project else "d")
+  return batched(functools.partial(_upsample_output_ffi, out, relu), rule, core_rank=3, shared=tuple(range(1, 9)))
 
 
 @functools.cache

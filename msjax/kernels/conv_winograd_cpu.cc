@@ -107,6 +107,12 @@ struct Problem : msjax::ConvShape {
   float* y;
   int64_t m = 0, n = 0;
   bool relu_input = false;  // the conv of max(x, 0)
+  // Where set, the conv's input row g is interpolated from x's source_rows
+  // rows: sum_t row_weight[g, t] x[row_index[g, t]] (2 taps; rows past the
+  // conv's `height` input rows are zeros). Else x holds the rows.
+  const int32_t* row_index = nullptr;
+  const float* row_weight = nullptr;
+  int64_t source_rows = 0;
   int64_t tile_width() const { return kw == 3 ? m : 1; }      // output columns per tile
   int64_t points() const { return kw == 3 ? n * n : n; }      // of a tile's transform
   int64_t tiles_wide() const { return (out_width + tile_width() - 1) / tile_width(); }
@@ -218,6 +224,23 @@ void TransformOutputs(const Problem& p, int64_t rows, int64_t first, int64_t cou
   }
 }
 
+// The item's n conv input rows from `first` (no padding: top = left = 0),
+// each interpolated from two of x's rows (Problem::row_index).
+inline void InterpolateRows(const Problem& p, int64_t b, int64_t first, float* dst) {
+  const int64_t row_floats = p.padded_width() * p.channels, x_floats = p.width * p.channels;
+  for (int64_t r = 0; r < p.n; ++r, dst += row_floats) {
+    const int64_t g = first + r;
+    std::fill_n(dst, row_floats, 0.0f);
+    if (g >= p.height) continue;
+    const float* a = p.x + (b * p.source_rows + p.row_index[2 * g]) * x_floats;
+    const float* c = p.x + (b * p.source_rows + p.row_index[2 * g + 1]) * x_floats;
+    const __m256 wa = _mm256_set1_ps(p.row_weight[2 * g]), wc = _mm256_set1_ps(p.row_weight[2 * g + 1]);
+    for (int64_t i = 0; i < x_floats; i += kLanes) {
+      _mm256_storeu_ps(dst + i, _mm256_fmadd_ps(wc, _mm256_loadu_ps(c + i), _mm256_mul_ps(wa, _mm256_loadu_ps(a + i))));
+    }
+  }
+}
+
 // One row of output tiles (work item `item`: image b, tile row) a chunk of
 // tiles at a time; finish(b, tile_row, rows, first, count) takes each
 // chunk's products.
@@ -225,7 +248,11 @@ template <int M, int KW, typename Finish>
 void TileRow(const Problem& p, int64_t item, Scratch& s, Finish&& finish) {
   const int64_t b = item / p.tiles_high(), tile_row = item % p.tiles_high();
   const int64_t rows = std::min<int64_t>(M, p.out_height - tile_row * M);
-  msjax::CopyPaddedRows(p, p.x, b, tile_row * M, p.n, p.padded_width(), s.rows.data());
+  if (p.row_index) {
+    InterpolateRows(p, b, tile_row * M, s.rows.data());
+  } else {
+    msjax::CopyPaddedRows(p, p.x, b, tile_row * M, p.n, p.padded_width(), s.rows.data());
+  }
   if (p.relu_input) {  // the padding stays 0
     const int64_t floats = p.n * p.padded_width() * p.channels;
     for (int64_t i = 0; i < floats; i += kLanes) {
@@ -314,26 +341,28 @@ ffi::Error ConvWinogradFused(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi:
   return RunWinograd(pool, x, u, top, left, y, name, p, e, residual ? residual->typed_data() : nullptr);
 }
 
-// The last stage of a DPT head's output layers in one pass
+// A stage of a DPT head's output layers in one pass
 // (msjax/models/output_layers.py, the forward's conv before the column
-// upsample): the [3, 1] conv with K's column taps stacked as output
-// channels (F(4, 3) down the rows, to y [rows, w, S D]), then per output
-// pixel (row, q) of the W upsampled columns
+// upsample): the conv's input rows interpolated from x's (2 taps a row),
+// the [3, 1] conv with K's column taps stacked as output channels (F(4, 3)
+// down the rows, to y [rows, w, S D]), then per output pixel (row, q) of
+// the W upsampled columns
 //   z = act(bias + sum_t weight[q, t] y_flat[index[q, t]])   (y_flat: y as [rows, w S, D])
-//   out[row, q, k] = out_bias[k] + sum_d z[d] out_kernel[k, d],
-// act a ReLU or none. Only out [..., rows, W, n] (n = 1 or 2 channels)
-// reaches memory: in the unfused form the conv's output (S D = 96 channels
-// at w = 296 columns) and the upsampled map (32 at 518) were each written
-// and read again, ~0.2 s of the 16-head multi_anchor program's ~1.8 s.
-// y of one row of tiles stays in the worker's scratch; an output column is
-// written once the chunks up to the last column it reads are done.
+//   out[row, q, k] = out_bias[k] + sum_d z[d] out_kernel[k, d]   (the last stage: n = 1 or 2)
+//   out[row, q, :] = z                                          (n = 0: the stage before)
+// act a ReLU or none. Only out [..., rows, W, n or D] reaches memory: in
+// the unfused form the interpolated rows, the conv's output (S D = 96
+// channels at w = 296 columns) and the upsampled map (32 at 518) were each
+// written and read again, ~0.25 s of the 16-head multi_anchor program's
+// ~1.8 s. y of one row of tiles stays in the worker's scratch; an output
+// column is written once the chunks up to the last column it reads are done.
 struct OutputStage {
   const int32_t* index;      // [W, T]: into y_flat's w S columns
   const float* weight;       // [W, T]
   const float* bias;         // [D]
   const float* out_kernel;   // [n, D]
   const float* out_bias;     // [n]
-  float* out;                // [..., rows, W, n]
+  float* out;                // [..., rows, W, n], or [..., rows, W, D] for n = 0
   int64_t width = 0, taps = 0, channels = 0, outputs = 0;  // W, T, D, n
   bool relu = false;
 };
@@ -361,6 +390,10 @@ int64_t EmitColumns(const Problem& p, const OutputStage& o, const float* y, int6
       if (o.relu) {
         for (int d = 0; d < DV; ++d) z[d] = _mm256_max_ps(z[d], _mm256_setzero_ps());
       }
+      if (o.outputs == 0) {
+        for (int d = 0; d < DV; ++d) _mm256_storeu_ps(out + (i * o.width + q) * DV * kLanes + d * kLanes, z[d]);
+        continue;
+      }
       float* pixel = out + (i * o.width + q) * o.outputs;
       for (int64_t k = 0; k < o.outputs; ++k) {
         __m256 sum = _mm256_mul_ps(z[0], _mm256_loadu_ps(o.out_kernel + k * DV * kLanes));
@@ -379,7 +412,7 @@ void OutputStageTileRow(const Problem& p, const OutputStage& o, int64_t item, Sc
   TileRow<4, 1>(p, item, s, [&](int64_t b, int64_t tile_row, int64_t rows, int64_t first, int64_t count) {
     TransformOutputs<4, 1>(p, rows, first, count, s, y.data(), p.out_width * p.out_channels);
     const int64_t ready = first + count;  // y's columns so far: a tile is one column
-    float* out = o.out + (b * p.out_height + tile_row * 4) * o.width * o.outputs;
+    float* out = o.out + (b * p.out_height + tile_row * 4) * o.width * (o.outputs ? o.outputs : o.channels);
     switch (o.channels / kLanes) {
       case 1: q = EmitColumns<1>(p, o, y.data(), rows, out, q, ready); break;
       case 2: q = EmitColumns<2>(p, o, y.data(), rows, out, q, ready); break;
@@ -390,35 +423,42 @@ void OutputStageTileRow(const Problem& p, const OutputStage& o, int64_t item, Sc
   });
 }
 
-ffi::Error ConvUpsampleOutput(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> u,
-                              ffi::Buffer<ffi::S32> index, ffi::Buffer<ffi::F32> weight, ffi::Buffer<ffi::F32> bias,
+ffi::Error ConvUpsampleOutput(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::S32> row_index,
+                              ffi::Buffer<ffi::F32> row_weight, ffi::Buffer<ffi::F32> u, ffi::Buffer<ffi::S32> index,
+                              ffi::Buffer<ffi::F32> weight, ffi::Buffer<ffi::F32> bias,
                               ffi::Buffer<ffi::F32> out_kernel, ffi::Buffer<ffi::F32> out_bias, bool relu,
                               ffi::ResultBuffer<ffi::F32> out) {
   const std::string name = "msjax_conv_upsample_output";
   const auto xd = x.dimensions(), ud = u.dimensions(), id = index.dimensions(), od = out->dimensions();
-  const auto kd = out_kernel.dimensions();
+  const auto kd = out_kernel.dimensions(), rd = row_index.dimensions();
   if (ud.size() != 4 || ud[0] != 6 || ud[1] != 1 || id.size() != 2 || weight.dimensions().size() != 2 ||
       weight.dimensions()[0] != id[0] || weight.dimensions()[1] != id[1] || bias.dimensions().size() != 1 ||
       kd.size() != 2 || out_bias.dimensions().size() != 1 || kd[0] != out_bias.dimensions()[0] ||
-      kd[1] != bias.dimensions()[0] || xd.size() < 3 || od.size() != xd.size()) {
-    return ffi::Error::InvalidArgument(name + ": takes x [..., R + 2, w, C], U [6, 1, C, S D], index and weight "
-                                       "[W, T], bias [D], out_kernel [n, D], out_bias [n] -> [..., R, W, n]");
+      kd[1] != bias.dimensions()[0] || xd.size() < 3 || od.size() != xd.size() || rd.size() != 2 || rd[1] != 2 ||
+      row_weight.dimensions().size() != 2 || row_weight.dimensions()[0] != rd[0] ||
+      row_weight.dimensions()[1] != 2 || rd[0] < 3) {
+    return ffi::Error::InvalidArgument(name + ": takes x [..., h, w, C], row_index and row_weight [R + 2, 2], U "
+                                       "[6, 1, C, S D], index and weight [W, T], bias [D], out_kernel [n, D], "
+                                       "out_bias [n] -> [..., R, W, n or D]");
   }
   OutputStage o;
   o.width = id[0], o.taps = id[1], o.channels = bias.dimensions()[0], o.outputs = kd[0], o.relu = relu;
   const size_t rank = xd.size();
-  std::vector<int64_t> conv_out(xd.begin(), xd.end());
-  conv_out[rank - 3] -= 2, conv_out[rank - 1] = ud[3];  // y [..., R, w, S D]
+  std::vector<int64_t> conv_in(xd.begin(), xd.end()), conv_out(xd.begin(), xd.end());
+  conv_in[rank - 3] = rd[0];  // the interpolated rows
+  conv_out[rank - 3] = rd[0] - 2, conv_out[rank - 1] = ud[3];  // y [..., R, w, S D]
   Problem p;
-  if (ffi::Error error = msjax::ReadConvShape(xd, conv_out, 3, 1, 0, 0, name, "y", p); error.failure()) return error;
+  if (ffi::Error error = msjax::ReadConvShape(conv_in, conv_out, 3, 1, 0, 0, name, "y", p); error.failure()) {
+    return error;
+  }
   for (size_t a = 0; a + 3 < rank; ++a) {
     if (od[a] != xd[a]) return ffi::Error::InvalidArgument(name + ": x and out differ in a leading axis");
   }
-  if (od[rank - 3] != p.out_height || od[rank - 2] != o.width || od[rank - 1] != o.outputs || ud[2] != p.channels ||
-      p.channels % kLanes != 0 || p.out_channels % kTileCols != 0 || o.channels % kLanes != 0 ||
+  if (od[rank - 3] != p.out_height || od[rank - 2] != o.width || od[rank - 1] != (o.outputs ? o.outputs : o.channels) ||
+      ud[2] != p.channels || p.channels % kLanes != 0 || p.out_channels % kTileCols != 0 ||
       (o.channels & (o.channels - 1)) != 0 || o.channels < kLanes || o.channels > 16 * kLanes ||
       p.out_channels % o.channels != 0 || o.taps > kMaxStageTaps) {
-    return ffi::Error::InvalidArgument(name + ": out must be [..., R, W, n], with C a multiple of 8, S D of 16, "
+    return ffi::Error::InvalidArgument(name + ": out must be [..., R, W, n or D], with C a multiple of 8, S D of 16, "
                                        "D 8, 16, 32, 64 or 128 and at most 8 taps");
   }
   const int64_t columns = p.out_width * (p.out_channels / o.channels);
@@ -426,9 +466,14 @@ ffi::Error ConvUpsampleOutput(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi
   if (std::any_of(index_data, index_data + o.width * o.taps, [&](int32_t i) { return i < 0 || i >= columns; })) {
     return ffi::Error::InvalidArgument(name + ": an index is outside y's w S columns");
   }
+  const int32_t* row_data = row_index.typed_data();
+  if (std::any_of(row_data, row_data + 2 * rd[0], [&](int32_t i) { return i < 0 || i >= xd[rank - 3]; })) {
+    return ffi::Error::InvalidArgument(name + ": a row index is outside x's rows");
+  }
   p.n = 6, p.m = 4;
   p.x = x.typed_data();
   p.u = u.typed_data();
+  p.row_index = row_data, p.row_weight = row_weight.typed_data(), p.source_rows = xd[rank - 3];
   o.index = index_data, o.weight = weight.typed_data(), o.bias = bias.typed_data();
   o.out_kernel = out_kernel.typed_data(), o.out_bias = out_bias.typed_data(), o.out = out->typed_data();
   if (p.batch == 0 || p.out_height == 0 || o.width == 0) return ffi::Error::Success();
@@ -459,6 +504,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MsjaxConvWinogradFused, ConvWinogradFused,
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MsjaxConvUpsampleOutput, ConvUpsampleOutput,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::S32>>()

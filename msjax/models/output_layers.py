@@ -33,12 +33,12 @@ channels) runs on the w input columns, and one resampling of 6 taps (2
 interpolation taps for each of the 3 column taps, `conv_column_taps`)
 upsamples and sums. That is w / W of the conv's FLOPs: 0.5 and 0.57 at
 the two stages of a DPT head, 3.8 of a ViT-S head's 22 GFLOP at 518x518.
-On CPU the last stage, conv first, and the 1x1 conv after it are one
-kernel (msjax/kernels/conv.py's `upsample_output`): the conv's 3 D channels
-on the w columns and the upsampled D channels on the W columns stay in the
-worker's cache, and only the n-channel output is written. Unfused, XLA
-wrote and read both again (~45 and ~32 MB a band at batch 8). In the
-16-head multi_anchor program that took 0.963x the time (bench/ab_setting.py).
+On CPU each conv-first stage is one kernel, its row interpolation
+included, and so is the 1x1 conv after the last (msjax/kernels/conv.py's
+`upsample_output`): the interpolated rows, the conv's 3 D channels on the
+w columns and the upsampled D channels on the W columns stay in the
+worker's cache, and only the stage's output is written. Unfused, XLA wrote
+and read each of them again (18-45 MB a band at batch 8).
 The backward recomputes and differentiates the upsample-then-conv form: its
 3x3 kernel gradient has msjax's CPU kernel, the [3, 1] conv's does not (kw
 C_in is not a multiple of 6), and autodiff of the conv-first form was
@@ -186,21 +186,22 @@ def _interpolate_rows(x_rows, rows):
   return jnp.einsum("rs,bswc->brwc", rows.astype(x_rows.dtype), x_rows)
 
 
-def _last_stage_xla(x_rows, kernel, taps, bias, out_kernel, out_bias, relu):
-  x_rows = _conv_then_upsample_columns(x_rows, kernel, taps) + bias
+def _unfused_stage(x_rows, rows, kernel, taps, bias, outputs, relu):
+  x_rows = _conv_then_upsample_columns(_interpolate_rows(x_rows, rows), kernel, taps) + bias
   if relu:
     x_rows = nn.relu(x_rows)
-  return jnp.einsum("brwc,cn->brwn", x_rows, out_kernel) + out_bias
+  return x_rows if outputs is None else jnp.einsum("brwc,cn->brwn", x_rows, outputs[0]) + outputs[1]
 
 
-def _last_stage(x_rows, kernel, taps, bias, out_kernel, out_bias, relu):
-  """The last stage, conv first, and the 1x1 output conv: `[B, rows + 2, w, C]`
-  -> `[B, rows, W, n]`, in one pass on CPU (msjax/kernels/conv.py's
-  `upsample_output`: only the n-channel output is written)."""
+def _fused_stage(x_rows, rows, kernel, taps, bias, outputs, relu):
+  """A conv-first stage on a band, `[B, span, w, C]` -> `[B, rows, W, D]`,
+  and after the last stage the 1x1 conv `outputs` (-> `[B, rows, W, n]`),
+  in one pass on CPU (msjax/kernels/conv.py's `upsample_output`: only its
+  output is written)."""
   return lax.platform_dependent(
-      x_rows, kernel, bias, out_kernel, out_bias,
-      cpu=lambda *a: cpu_conv.upsample_output(a[0], a[1], taps, *a[2:], relu),
-      default=lambda *a: _last_stage_xla(a[0], a[1], taps, *a[2:], relu))
+      x_rows, rows, kernel, bias, outputs,
+      cpu=lambda x, r, k, b, o: cpu_conv.upsample_output(x, r, k, taps, b, o, relu),
+      default=lambda x, r, k, b, o: _unfused_stage(x, r, k, taps, b, o, relu))
 
 
 def _band(x_rows, interpolations, weights, stages, column_taps, conv_first):
@@ -211,9 +212,15 @@ def _band(x_rows, interpolations, weights, stages, column_taps, conv_first):
   *convs, (out_kernel, out_bias) = weights
   for k, (stage, interpolation, (kernel, bias), taps, first) in enumerate(zip(stages, interpolations, convs,
                                                                                column_taps, conv_first)):
+    last = k == len(stages) - 1
+    if first and isinstance(interpolation, tuple) and cpu_conv.upsample_output_supported(
+        x_rows, kernel, bias, out_kernel if last else None):
+      x_rows = _fused_stage(x_rows, interpolation, kernel, taps, bias, (out_kernel, out_bias) if last else None,
+                            stage.relu)
+      if last:
+        return x_rows
+      continue
     x_rows = _interpolate_rows(x_rows, interpolation)  # [B, rows + 2, w, C]
-    if first and k == len(stages) - 1 and cpu_conv.upsample_output_supported(x_rows, kernel, bias, out_kernel):
-      return _last_stage(x_rows, kernel, taps, bias, out_kernel, out_bias, stage.relu)
     if first:
       x_rows = _conv_then_upsample_columns(x_rows, kernel, taps)
     else:
