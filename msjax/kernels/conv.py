@@ -1,6 +1,7 @@
 """The JAX side of `conv_forward_cpu.cc`, `conv_winograd_cpu.cc` and
 `conv_kernel_gradient_cpu.cc`: a stride-1 conv and its kernel gradient on CPU,
-and a DPT head's last output stage in one pass (`upsample_output`).
+the Winograd conv with its bias, ReLUs and a residual (`fused_forward`), and
+a DPT output stage in one pass (`upsample_output`).
 
 `forward(x, kernel, padding)` takes x `[..., H, W, C_in]` and the kernel
 `[kh, kw, C_in, C_out]` (float32) and returns `[..., Ho, Wo, C_out]`, what

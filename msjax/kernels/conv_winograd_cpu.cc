@@ -32,6 +32,12 @@
 // and multiplied a chunk at a time (the chunk's transformed tiles stay in
 // L2), and it writes only its own output rows, so the result does not
 // depend on which thread ran what.
+//
+// Two more targets share the transforms and the products:
+// - msjax_conv_winograd_fused: y = act(conv(x or max(x, 0)) + bias (+ a
+//   residual)), a DPT residual conv unit's convs with its ReLUs, biases and
+//   sum (msjax/models/residual_unit.py);
+// - msjax_conv_upsample_output: a DPT output stage in one pass (below).
 
 #include <algorithm>
 #include <cstdint>
