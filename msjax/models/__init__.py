@@ -1,7 +1,8 @@
 """Models: the DINOv2 encoder, DPT heads, Metric-Solver and the one_head baseline.
 
 `build_model(model_config)` turns a config (see `variants.py`) into a Flax module;
-`tiny_config(name)` is a small config for tests.
+`tiny_config(name)` is a small config for tests. `model_config.impl` picks the
+reference networks (TPU, GPU) or their CPU form (msjax/models/impl.py).
 """
 
 from __future__ import annotations
@@ -11,31 +12,51 @@ import jax.numpy as jnp
 import numpy as np
 
 from msjax import xla_options
+from msjax.models import impl as implementations
 from msjax.models.dpt import HIDDEN_FEATURES
 from msjax.models.layers import normalize_images
-from msjax.models.matmul import MATMUL_DTYPES
 from msjax.models.metric_solver import MetricSolver
 from msjax.models.one_head import OneHead
 from msjax.models.variants import ANCHORS, ENCODERS, HEADS, encoder_spec, model_config, tiny_config
+from msjax.models.vit import ATTENTION_IMPLEMENTATIONS, REMAT_POLICIES
 
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+MATMUL_DTYPES = {"float32": None, "bfloat16": jnp.bfloat16}  # None: the model's dtype
 
 __all__ = ["ANCHORS", "ENCODERS", "HEADS", "MetricSolver", "OneHead", "build_model",
            "count_params", "init_params", "model_config", "normalize_images", "param_shapes", "tiny_config",
-           "DTYPES"]
+           "DTYPES", "resolve_impl"]
 
 
-def build_model(model_config):
-  """A `MetricSolver` or `OneHead` module for a model config (dict or ConfigDict)."""
+def _choice(config, key, default, choices):
+  value = config.get(key) or default  # absent (None) in older checkpoints
+  if value not in choices:
+    raise ValueError(f"model config {key} {value!r}: expected one of {tuple(choices)}")
+  return value
+
+
+def resolve_impl(model_config, impl: str | None = None, devices=None) -> str:
+  """"reference" or "cpu": `impl` if given, else the config's (default "auto"),
+  with "auto" resolved for `devices` (default: jax.devices())."""
+  chosen = impl or dict(model_config).get("impl") or "auto"
+  return implementations.resolve(chosen, devices)
+
+
+def build_model(model_config, impl: str | None = None, devices=None):
+  """A `MetricSolver` or `OneHead` module for a model config (dict or ConfigDict).
+
+  `impl` overrides the config's `impl`; "auto" resolves for `devices`
+  (default: jax.devices()): a program for other devices (a TPU topology
+  compiled here) passes them.
+  """
   config = dict(model_config)
   name = config.get("name")
-  dtype = config.get("dtype", "float32")
-  if dtype not in DTYPES:
-    raise ValueError(f"model config dtype {dtype!r}: expected one of {tuple(DTYPES)}")
-  matmul_dtype = config.get("matmul_dtype") or "float32"  # absent from older checkpoints
-  if matmul_dtype not in MATMUL_DTYPES:
-    raise ValueError(f"model config matmul_dtype {matmul_dtype!r}: expected one of "
-                     f"{tuple(MATMUL_DTYPES)}")
+  dtype = _choice(config, "dtype", "float32", DTYPES)
+  matmul_dtype = _choice(config, "matmul_dtype", "float32", MATMUL_DTYPES)
+  attention = _choice(config, "attention", "xla", ATTENTION_IMPLEMENTATIONS)
+  # Older checkpoints carry `remat: bool` instead.
+  remat_policy = _choice(config, "remat_policy", "full" if config.get("remat") else "none",
+                         REMAT_POLICIES)
   common = dict(
       encoder=encoder_spec(config["encoder"]),
       head_features=int(config["head_features"]),
@@ -43,8 +64,10 @@ def build_model(model_config):
       head_hidden_features=int(config.get("head_hidden_features") or HIDDEN_FEATURES),
       interpolate_offset=float(config.get("interpolate_offset", 0.1)),
       dtype=DTYPES[dtype],
-      remat=bool(config.get("remat", False)),
+      remat_policy=remat_policy,
       matmul_dtype=MATMUL_DTYPES[matmul_dtype],
+      attention=attention,
+      impl=resolve_impl(config, impl, devices),
   )
   if name == "metric_solver":
     anchors = tuple(float(a) for a in config["anchors"])

@@ -1,9 +1,9 @@
 """Metric-Solver: DINOv2 encoder, an anchor-embedding table, near and far DPT heads.
 
 Each head adds a projection of the anchor's embedding to every patch token of
-the four encoder features it reads (DESIGN.md section 1). The near head
-predicts `d / a` (sigmoid) and the mask logit `1[d <= a]`; the far head
-predicts `exp(-k (d - a))` (sigmoid).
+the four encoder features it reads (msjax/models/conditioning.py; paper
+Sec. 3.2, docs/METHOD.md). The near head predicts `d / a` (sigmoid) and the
+mask logit of `1[d <= a]`; the far head predicts `exp(-k (d - a))` (sigmoid).
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from typing import Any, Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
-from msjax.models.dpt import HIDDEN_FEATURES, DPTHead
-from msjax.models.vit import DINOv2
+from msjax.models import impl as implementations
+from msjax.models.dpt import HIDDEN_FEATURES
 
 
 class MetricSolver(nn.Module):
@@ -35,19 +35,22 @@ class MetricSolver(nn.Module):
   anchor_dim: int | None = None
   interpolate_offset: float = 0.1
   dtype: Any = jnp.float32
-  remat: bool = False
+  remat_policy: str = "none"
   head_hidden_features: int = HIDDEN_FEATURES
-  matmul_dtype: Any = None  # the encoder's Dense layers (msjax/models/matmul.py)
+  matmul_dtype: Any = None  # the encoder's Dense layers: round to it, accumulate in float32
+  attention: str = "xla"
+  impl: str = "reference"  # msjax/models/impl.py
 
   def setup(self):
-    self.pretrained = DINOv2(**self.encoder, interpolate_offset=self.interpolate_offset,
-                             dtype=self.dtype, remat=self.remat,
-                             matmul_dtype=self.matmul_dtype)
+    encoder, dpt_head = implementations.modules(self.impl)
+    self.pretrained = encoder(**self.encoder, interpolate_offset=self.interpolate_offset,
+                              dtype=self.dtype, remat_policy=self.remat_policy,
+                              attention=self.attention, matmul_dtype=self.matmul_dtype)
     self.anchor_embedding = nn.Embed(len(self.anchors),
                                      self.anchor_dim or self.encoder["width"])
-    head = lambda with_mask: DPTHead(self.head_features, tuple(self.head_out_channels),
-                                     with_mask=with_mask, dtype=self.dtype,
-                                     hidden_features=self.head_hidden_features)
+    head = lambda with_mask: dpt_head(self.head_features, tuple(self.head_out_channels),
+                                      with_mask=with_mask, dtype=self.dtype,
+                                      hidden_features=self.head_hidden_features)
     self.near_head = head(True)
     self.far_head = head(False)
 

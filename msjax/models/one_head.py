@@ -11,8 +11,8 @@ from typing import Any
 import flax.linen as nn
 import jax.numpy as jnp
 
-from msjax.models.dpt import HIDDEN_FEATURES, DPTHead
-from msjax.models.vit import DINOv2
+from msjax.models import impl as implementations
+from msjax.models.dpt import HIDDEN_FEATURES
 
 
 class OneHead(nn.Module):
@@ -24,15 +24,18 @@ class OneHead(nn.Module):
   max_depth: float | None = None
   interpolate_offset: float = 0.1
   dtype: Any = jnp.float32
-  remat: bool = False
+  remat_policy: str = "none"
   head_hidden_features: int = HIDDEN_FEATURES
-  matmul_dtype: Any = None  # the encoder's Dense layers (msjax/models/matmul.py)
+  matmul_dtype: Any = None  # the encoder's Dense layers: round to it, accumulate in float32
+  attention: str = "xla"
+  impl: str = "reference"  # msjax/models/impl.py
 
   def setup(self):
-    self.pretrained = DINOv2(**self.encoder, interpolate_offset=self.interpolate_offset,
-                             dtype=self.dtype, remat=self.remat,
-                             matmul_dtype=self.matmul_dtype)
-    self.depth_head = DPTHead(self.head_features, tuple(self.head_out_channels),
+    encoder, dpt_head = implementations.modules(self.impl)
+    self.pretrained = encoder(**self.encoder, interpolate_offset=self.interpolate_offset,
+                              dtype=self.dtype, remat_policy=self.remat_policy,
+                              attention=self.attention, matmul_dtype=self.matmul_dtype)
+    self.depth_head = dpt_head(self.head_features, tuple(self.head_out_channels),
                               dtype=self.dtype, hidden_features=self.head_hidden_features)
 
   def __call__(self, images):

@@ -8,10 +8,16 @@ A model config is a dict / ConfigDict:
   head_out_channels  the four projection widths  a named encoder, tiny for a dict)
   head_hidden_features  the last hidden layer's width, at full resolution (32, DAv2's)
   interpolate_offset DINOv2's position-embedding offset (0.1)
-  dtype              compute dtype 'float32' | 'bfloat16' (params stay float32)
+  dtype              compute dtype 'float32' | 'bfloat16' (parameters, optimizer
+                     state, losses and the output sigmoid/decode stay float32)
   matmul_dtype       'float32' | 'bfloat16': the encoder's Dense layers round their
-                     inputs to it and accumulate in float32 (AMX on CPU; matmul.py)
-  remat              rematerialize each ViT block in the backward pass
+                     inputs to it and accumulate in float32 (AMX tiles on CPU)
+  remat_policy       'none' | 'dots_saveable' | 'dots_with_no_batch_dims_saveable' |
+                     'full': what each ViT block keeps for the backward pass
+                     (jax.checkpoint_policies; 'full' keeps only its input)
+  attention          'xla' | 'cudnn' (NVIDIA GPUs): jax.nn.dot_product_attention's
+                     implementation
+  impl               'auto' | 'reference' | 'cpu' (msjax/models/impl.py)
 metric_solver: anchors (metres), anchor_dim (None: encoder width), k, eps.
 one_head: relative (ReLU output) or max_depth (sigmoid * max_depth).
 """
@@ -51,7 +57,8 @@ def model_config(name: str = "metric_solver", encoder="vits", **overrides):
   if isinstance(encoder, str) and encoder not in ENCODERS:
     raise ValueError(f"encoder {encoder!r}: expected one of {tuple(ENCODERS)} or a dict")
   config = dict(name=name, encoder=encoder, interpolate_offset=0.1,
-                dtype="float32", matmul_dtype="float32", remat=False)
+                dtype="float32", matmul_dtype="float32", remat_policy="none", attention="xla",
+                impl="auto")
   config.update(HEADS[encoder] if isinstance(encoder, str) else TINY_HEAD)
   if name == "metric_solver":
     config.update(anchors=ANCHORS, anchor_dim=None, k=0.025, eps=1e-6)

@@ -1,27 +1,31 @@
-"""DINOv2 ViT encoder (Oquab et al. 2023) as Depth Anything V2 uses it.
+"""DINOv2 (Oquab et al. 2023) as Depth Anything V2 uses it, in stock Flax.
 
-Module and parameter names mirror the official PyTorch state_dict
-(`patch_embed.proj`, `blocks.{i}.attn.qkv`, `ls1.gamma`, ...) so that a
-checkpoint converts by renaming. Patch 14, class token, learned position
-embedding for a 37x37 grid (518 px), LayerScale, exact GELU, LayerNorm eps 1e-6.
+Read beside DINOv2's `vision_transformer.py` and `layers/`: module and
+parameter names mirror the official PyTorch state_dict (`patch_embed.proj`,
+`blocks.{i}.attn.qkv`, `blocks.{i}.ls1.gamma`, ...), so a checkpoint converts
+by renaming. Patch 14, a class token, learned position embeddings for a
+37x37 grid (518 px) interpolated to other grids, LayerScale, exact GELU,
+LayerNorm eps 1e-6. This is the model TPUs and GPUs run
+(`model.impl="reference"`); msjax/kernels/model/vit.py is its CPU form with
+the same parameters.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from jax import lax
 
-from msjax.models import layers, matmul
-from msjax.models.attention import token_attention
-from msjax.models.gelu import exact_gelu
-from msjax.models.layer_norm import LayerNorm, LayerNormWeights, layer_norm, layer_norm_dense
-from msjax.models.scaled_dense import scaled_dense
+from msjax.models import layers
 
 PATCH = 14
 LN_EPS = 1e-6
+ATTENTION_IMPLEMENTATIONS = ("xla", "cudnn")
+REMAT_POLICIES = ("none", "dots_saveable", "dots_with_no_batch_dims_saveable", "full")
 
 dense_init = nn.initializers.truncated_normal(0.02)
 
@@ -50,6 +54,37 @@ def interpolate_pos_embed(pos_embed, grid_hw, offset: float):
   return jnp.concatenate([cls_pos, grid], axis=1)
 
 
+def dot_product_attention(qkv, heads: int, implementation: str = "xla"):
+  """Multi-head softmax attention on DINOv2's fused projection.
+
+  qkv `[B, N, 3 D]`, its last axis laid out (3, heads, D / heads) as torch's
+  `qkv(x).reshape(B, N, 3, heads, D // heads)` -> `[B, N, D]`. `implementation`
+  is `jax.nn.dot_product_attention`'s: "xla" anywhere, "cudnn" on NVIDIA GPUs.
+  """
+  if implementation not in ATTENTION_IMPLEMENTATIONS:
+    raise ValueError(f"model config attention {implementation!r}: expected one of "
+                     f"{ATTENTION_IMPLEMENTATIONS}")
+  b, n, _ = qkv.shape
+  q, k, v = (t[:, :, 0] for t in jnp.split(qkv.reshape(b, n, 3, heads, -1), 3, axis=2))
+  out = jax.nn.dot_product_attention(q, k, v, implementation=implementation)  # [B, N, heads, D / heads]
+  return out.reshape(b, n, -1)
+
+
+def matmul_dot_general(matmul_dtype):
+  """nn.Dense's `dot_general` that rounds both operands to `matmul_dtype` and
+  accumulates in float32 (None: XLA's own, in the layer's dtype)."""
+  if matmul_dtype is None:
+    return lax.dot_general
+
+  def rounded(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+    del preferred_element_type
+    out = lax.dot_general(lhs.astype(matmul_dtype), rhs.astype(matmul_dtype), dimension_numbers,
+                          precision, preferred_element_type=jnp.float32)
+    return out.astype(jnp.result_type(lhs, rhs))
+
+  return rounded
+
+
 class PatchEmbed(nn.Module):
   width: int
   dtype: Any = jnp.float32
@@ -60,59 +95,19 @@ class PatchEmbed(nn.Module):
                    padding="VALID", dtype=self.dtype, name="proj")(images)
 
 
-def dense(features: int, name: str, dtype, matmul_dtype):
-  return nn.Dense(features, dtype=dtype, kernel_init=dense_init,
-                  dot_general=matmul.dot_general(matmul_dtype), name=name)
-
-
 class Attention(nn.Module):
   heads: int
   dtype: Any = jnp.float32
-  matmul_dtype: Any = None  # see msjax/models/matmul.py
+  implementation: str = "xla"
+  matmul_dtype: Any = None
 
   @nn.compact
-  def __call__(self, x, norm, gamma):  # [B, N, D], norm1's (scale, bias), the LayerScale after proj [D]
+  def __call__(self, x):  # [B, N, D]
     d = x.shape[-1]
-    # The fused qkv's output axis is laid out (3, heads, head_dim), as in torch.
-    qkv = NormDense(3 * d, self.dtype, self.matmul_dtype, name="qkv")(x, norm)
-    return ScaledDense(d, None, self.dtype, self.matmul_dtype, name="proj")(
-        token_attention(qkv, self.heads), gamma)
-
-
-def _dense_parameters(module: nn.Module, in_features: int, features: int):
-  """nn.Dense's parameters as `dense` makes them: kernel `[in, features]`, bias `[features]`."""
-  return (module.param("kernel", dense_init, (in_features, features), jnp.float32),
-          module.param("bias", nn.initializers.zeros, (features,), jnp.float32))
-
-
-class NormDense(nn.Module):
-  """`nn.Dense(features)(LayerNorm(x))` with nn.Dense's parameters (the norm's
-  are the caller's), the gradient of msjax.models.layer_norm.layer_norm_dense."""
-  features: int
-  dtype: Any = jnp.float32
-  matmul_dtype: Any = None
-
-  @nn.compact
-  def __call__(self, x, norm):  # [..., k], (scale, bias) [k] -> [..., features]
-    kernel, bias = _dense_parameters(self, x.shape[-1], self.features)
-    kernel, bias = nn.dtypes.promote_dtype(kernel, bias, dtype=self.dtype)
-    return layer_norm_dense(x, *norm, kernel, bias, LN_EPS, jnp.dtype(self.dtype),
-                            matmul.dot_general(self.matmul_dtype))
-
-
-class ScaledDense(nn.Module):
-  """`nn.Dense(features)(activation(a)) * gamma` with nn.Dense's parameters and
-  the gradient of msjax.models.scaled_dense (it keeps only a)."""
-  features: int
-  activation: Any = None
-  dtype: Any = jnp.float32
-  matmul_dtype: Any = None
-
-  @nn.compact
-  def __call__(self, a, gamma):  # [..., k], [features] -> [..., features]
-    kernel, bias = _dense_parameters(self, a.shape[-1], self.features)
-    a, kernel, bias, gamma = nn.dtypes.promote_dtype(a, kernel, bias, gamma, dtype=self.dtype)
-    return scaled_dense(a, kernel, bias, gamma, self.activation, matmul.dot_general(self.matmul_dtype))
+    dense = functools.partial(nn.Dense, dtype=self.dtype, kernel_init=dense_init,
+                              dot_general=matmul_dot_general(self.matmul_dtype))
+    qkv = dense(3 * d, name="qkv")(x)
+    return dense(d, name="proj")(dot_product_attention(qkv, self.heads, self.implementation))
 
 
 class Mlp(nn.Module):
@@ -121,10 +116,11 @@ class Mlp(nn.Module):
   matmul_dtype: Any = None
 
   @nn.compact
-  def __call__(self, x, norm, gamma):  # [B, N, D], norm2's (scale, bias), the LayerScale after fc2 [D]
-    h = NormDense(self.hidden, self.dtype, self.matmul_dtype, name="fc1")(x, norm)
-    # torch's nn.GELU is exact; applied inside fc2, whose gradient then keeps h only.
-    return ScaledDense(x.shape[-1], exact_gelu, self.dtype, self.matmul_dtype, name="fc2")(h, gamma)
+  def __call__(self, x):
+    dense = functools.partial(nn.Dense, dtype=self.dtype, kernel_init=dense_init,
+                              dot_general=matmul_dot_general(self.matmul_dtype))
+    h = nn.gelu(dense(self.hidden, name="fc1")(x), approximate=False)  # torch's nn.GELU is exact
+    return dense(x.shape[-1], name="fc2")(h)
 
 
 class SwiGLU(nn.Module):
@@ -135,19 +131,19 @@ class SwiGLU(nn.Module):
 
   @nn.compact
   def __call__(self, x):
-    h = dense(2 * self.hidden, "w12", self.dtype, self.matmul_dtype)(x)
-    gate, up = jnp.split(h, 2, axis=-1)
-    return dense(x.shape[-1], "w3", self.dtype, self.matmul_dtype)(nn.silu(gate) * up)
+    dense = functools.partial(nn.Dense, dtype=self.dtype, kernel_init=dense_init,
+                              dot_general=matmul_dot_general(self.matmul_dtype))
+    gate, up = jnp.split(dense(2 * self.hidden, name="w12")(x), 2, axis=-1)
+    return dense(x.shape[-1], name="w3")(nn.silu(gate) * up)
 
 
 class LayerScale(nn.Module):
-  """DINOv2's LayerScale parameter: `__call__(width)` -> gamma `[width]`,
-  which the branch's last Dense layer multiplies by (ScaledDense)."""
   init_value: float = 1.0
 
   @nn.compact
-  def __call__(self, width: int):
-    return self.param("gamma", nn.initializers.constant(self.init_value), (width,), jnp.float32)
+  def __call__(self, x):
+    gamma = self.param("gamma", nn.initializers.constant(self.init_value), (x.shape[-1],), jnp.float32)
+    return x * gamma.astype(x.dtype)
 
 
 class Block(nn.Module):
@@ -155,36 +151,59 @@ class Block(nn.Module):
   mlp_ratio: float
   ffn: str = "mlp"
   dtype: Any = jnp.float32
+  attention: str = "xla"
   matmul_dtype: Any = None
 
   @nn.compact
   def __call__(self, x):  # [B, N, D]
     d = x.shape[-1]
-    # The norms are applied inside the Dense layers after them (NormDense).
-    norm = lambda name: LayerNormWeights(name=name)(d)
-    x = x + Attention(self.heads, self.dtype, self.matmul_dtype, name="attn")(
-        x, norm("norm1"), LayerScale(name="ls1")(d))
+    norm = functools.partial(nn.LayerNorm, epsilon=LN_EPS, dtype=self.dtype)
     if self.ffn == "swiglu":
-      ffn = SwiGLU(swiglu_hidden(d, self.mlp_ratio), self.dtype, self.matmul_dtype, name="mlp")
-      normed = layer_norm(x, *norm("norm2"), LN_EPS, jnp.dtype(self.dtype))
-      return x + ffn(normed) * LayerScale(name="ls2")(d).astype(x.dtype)
-    mlp = Mlp(int(d * self.mlp_ratio), self.dtype, self.matmul_dtype, name="mlp")
-    return x + mlp(x, norm("norm2"), LayerScale(name="ls2")(d))
+      mlp = SwiGLU(swiglu_hidden(d, self.mlp_ratio), self.dtype, self.matmul_dtype, name="mlp")
+    else:
+      mlp = Mlp(int(d * self.mlp_ratio), self.dtype, self.matmul_dtype, name="mlp")
+    attn = Attention(self.heads, self.dtype, self.attention, self.matmul_dtype, name="attn")
+    x = x + LayerScale(name="ls1")(attn(norm(name="norm1")(x)))
+    x = x + LayerScale(name="ls2")(mlp(norm(name="norm2")(x)))
+    return x
 
 
-def _on_explicit_axes(x) -> bool:
-  """Whether x's type names a mesh with Explicit axes: there every op
-  needs its operands' shardings to agree, which msjax's layers (written for
-  Auto axes, where XLA propagates them) do not arrange."""
-  mesh = getattr(getattr(jax.typeof(x), "sharding", None), "mesh", None)
-  return any(axis == jax.sharding.AxisType.Explicit for axis in getattr(mesh, "axis_types", ()))
+def remat(block, policy: str):
+  """`block` (a Module class) under `policy`: "none", "full" (recompute all of
+  it in the backward), or a `jax.checkpoint_policies` name (what to keep)."""
+  if policy not in REMAT_POLICIES:
+    raise ValueError(f"model config remat_policy {policy!r}: expected one of {REMAT_POLICIES}")
+  if policy == "none":
+    return block
+  if policy == "full":
+    return nn.remat(block)
+  return nn.remat(block, policy=getattr(jax.checkpoint_policies, policy))
+
+
+def check_inputs(images, taps: Sequence[int], depth: int):
+  """The errors both forms of the encoder give for inputs they cannot run."""
+  height, width = images.shape[1:3]
+  if height % PATCH or width % PATCH:
+    raise ValueError(f"images: height and width must be multiples of {PATCH}, got {height}x{width}")
+  mesh = getattr(getattr(jax.typeof(images), "sharding", None), "mesh", None)
+  if any(axis == jax.sharding.AxisType.Explicit for axis in getattr(mesh, "axis_types", ())):
+    # Under Explicit axes every op needs its operands' shardings to agree,
+    # which layers written for Auto axes (XLA propagates them) do not arrange.
+    raise ValueError(
+        "images: sharded over a mesh with Explicit axes (jax.make_mesh's default, under jax.set_mesh); "
+        "msjax's models run under Auto axes: msjax.parallel.make_mesh, or jax.make_mesh(..., "
+        "axis_types=(jax.sharding.AxisType.Auto,) * len(axis_names))")
+  if max(taps) != depth - 1:
+    # Blocks after the last tap would be weights that never run.
+    raise ValueError(f"encoder taps {tuple(taps)}: the last tap must be the last block ({depth - 1})")
 
 
 class DINOv2(nn.Module):
-  """Returns the normed patch tokens of the tapped blocks, `taps` 0-based.
+  """The normed patch tokens of the tapped blocks, `taps` 0-based.
 
   `__call__(images [B, H, W, 3])` -> tuple of `[B, H/14, W/14, width]`, one per
-  tap. H and W must be multiples of 14.
+  tap (DAv2's `get_intermediate_layers(..., norm=True)` without the class
+  token). H and W must be multiples of 14.
   """
   width: int
   depth: int
@@ -195,27 +214,24 @@ class DINOv2(nn.Module):
   grid: int = 37
   interpolate_offset: float = 0.1
   dtype: Any = jnp.float32
-  remat: bool = False
-  matmul_dtype: Any = None  # bfloat16: the Dense layers on AMX (msjax/models/matmul.py)
+  remat_policy: str = "none"
+  attention: str = "xla"
+  matmul_dtype: Any = None
+
+  # The CPU form (msjax/kernels/model/vit.py) is this module with its own two.
+  def block_class(self):
+    return Block
+
+  def norm_class(self):
+    return nn.LayerNorm
 
   @nn.compact
   def __call__(self, images):
-    b, height, width, _ = images.shape
-    if height % PATCH or width % PATCH:
-      raise ValueError(f"images: height and width must be multiples of {PATCH}, "
-                       f"got {height}x{width}")
-    if _on_explicit_axes(images):
-      raise ValueError(
-          "images: sharded over a mesh with Explicit axes (jax.make_mesh's default, under jax.set_mesh); "
-          "msjax's models run under Auto axes: msjax.parallel.make_mesh, or jax.make_mesh(..., "
-          "axis_types=(jax.sharding.AxisType.Auto,) * len(axis_names))")
-    if max(self.taps) != self.depth - 1:
-      # Blocks after the last tap would be weights that never run.
-      raise ValueError(f"encoder taps {tuple(self.taps)}: the last tap must be the "
-                       f"last block ({self.depth - 1})")
+    check_inputs(images, self.taps, self.depth)
+    b = images.shape[0]
     d = self.width
     x = PatchEmbed(d, self.dtype, name="patch_embed")(images.astype(self.dtype))
-    h, w = x.shape[1], x.shape[2]
+    h, w = x.shape[1:3]
     x = x.reshape(b, h * w, d)
 
     cls_token = self.param("cls_token", nn.initializers.normal(1e-6), (1, 1, d))
@@ -226,12 +242,12 @@ class DINOv2(nn.Module):
     x = jnp.concatenate([jnp.broadcast_to(cls_token, (b, 1, d)).astype(x.dtype), x], 1)
     x = x + interpolate_pos_embed(pos_embed, (h, w), self.interpolate_offset).astype(x.dtype)
 
-    block = nn.remat(Block) if self.remat else Block
-    norm = LayerNorm(LN_EPS, dtype=self.dtype, name="norm")
+    block = remat(self.block_class(), self.remat_policy)
+    norm = self.norm_class()(epsilon=LN_EPS, dtype=self.dtype, name="norm")
     outputs = []
     for i in range(self.depth):
-      x = block(self.heads, self.mlp_ratio, self.ffn, self.dtype, self.matmul_dtype,
-                name=f"blocks_{i}")(x)
+      x = block(heads=self.heads, mlp_ratio=self.mlp_ratio, ffn=self.ffn, dtype=self.dtype,
+                attention=self.attention, matmul_dtype=self.matmul_dtype, name=f"blocks_{i}")(x)
       if i in self.taps:
         outputs.append(norm(x)[:, 1:].reshape(b, h, w, d))
     return tuple(outputs)

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from msjax.models import recompute
+from msjax.kernels.model import recompute
 
 
 @jax.custom_vjp

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from msjax.models import matmul, recompute
+from msjax.kernels.model import matmul, recompute
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5))

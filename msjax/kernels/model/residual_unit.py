@@ -20,7 +20,7 @@ import jax
 from jax import lax
 
 from msjax.kernels import conv as cpu_conv
-from msjax.models import conv
+from msjax.kernels.model import conv
 
 PAD = ((1, 1), (1, 1))
 

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from msjax.models import matmul, recompute
+from msjax.kernels.model import matmul, recompute
 
 
 def _statistics(x, epsilon):

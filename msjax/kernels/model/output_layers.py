@@ -59,7 +59,8 @@ import numpy as np
 from jax import lax
 
 from msjax.kernels import conv as cpu_conv
-from msjax.models import conv, layers
+from msjax.models import layers
+from msjax.kernels.model import conv
 
 # One band of the full-resolution map, per image: ~58 rows at 518 (C = 32).
 # 2-16 MiB took the same time on the Xeon (docs/BENCHMARKS.md); on the EPYC,

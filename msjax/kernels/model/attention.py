@@ -44,7 +44,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from msjax.kernels import attention as cpu_attention
-from msjax.models import recompute
+from msjax.kernels.model import recompute
 
 
 def _scaled(q):

@@ -49,7 +49,7 @@ import numpy as np
 from jax import lax
 
 from msjax.kernels import conv as cpu_conv
-from msjax.models import recompute
+from msjax.kernels.model import recompute
 
 CHUNK_BYTES = 1024 * 1024  # one chunk of the stacked x per kernel-gradient step: in L2 with its dy
 MIN_CHUNKS = 4  # smaller maps (per image) keep XLA's kernel gradient

@@ -1,0 +1,153 @@
+"""The CPU form of DINOv2 (msjax/models/vit.py), with the same parameters.
+
+Each block is the reference's `x + ls1(attn(norm1(x)))`, `x + ls2(mlp(norm2(x)))`
+with its pieces fused for XLA:CPU and msjax's kernels: each LayerNorm runs
+inside the Dense layer after it (`NormDense`, whose gradient recomputes the
+normed tokens instead of keeping them), the LayerScale and fc2's GELU inside
+the Dense layer that feeds them (`ScaledDense`), and the attention is
+msjax's kernel (`token_attention`, forward and backward).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from msjax.models import vit
+from msjax.models.vit import LN_EPS, swiglu_hidden
+from msjax.kernels.model import matmul
+from msjax.kernels.model.attention import token_attention
+from msjax.kernels.model.gelu import exact_gelu
+from msjax.kernels.model.layer_norm import LayerNorm, LayerNormWeights, layer_norm, layer_norm_dense
+from msjax.kernels.model.scaled_dense import scaled_dense
+
+dense_init = nn.initializers.truncated_normal(0.02)
+
+
+def dense(features: int, name: str, dtype, matmul_dtype):
+  return nn.Dense(features, dtype=dtype, kernel_init=dense_init,
+                  dot_general=matmul.dot_general(matmul_dtype), name=name)
+
+
+class Attention(nn.Module):
+  heads: int
+  dtype: Any = jnp.float32
+  matmul_dtype: Any = None  # see msjax/models/matmul.py
+
+  @nn.compact
+  def __call__(self, x, norm, gamma):  # [B, N, D], norm1's (scale, bias), the LayerScale after proj [D]
+    d = x.shape[-1]
+    # The fused qkv's output axis is laid out (3, heads, head_dim), as in torch.
+    qkv = NormDense(3 * d, self.dtype, self.matmul_dtype, name="qkv")(x, norm)
+    return ScaledDense(d, None, self.dtype, self.matmul_dtype, name="proj")(
+        token_attention(qkv, self.heads), gamma)
+
+
+def _dense_parameters(module: nn.Module, in_features: int, features: int):
+  """nn.Dense's parameters as `dense` makes them: kernel `[in, features]`, bias `[features]`."""
+  return (module.param("kernel", dense_init, (in_features, features), jnp.float32),
+          module.param("bias", nn.initializers.zeros, (features,), jnp.float32))
+
+
+class NormDense(nn.Module):
+  """`nn.Dense(features)(LayerNorm(x))` with nn.Dense's parameters (the norm's
+  are the caller's), the gradient of msjax.models.layer_norm.layer_norm_dense."""
+  features: int
+  dtype: Any = jnp.float32
+  matmul_dtype: Any = None
+
+  @nn.compact
+  def __call__(self, x, norm):  # [..., k], (scale, bias) [k] -> [..., features]
+    kernel, bias = _dense_parameters(self, x.shape[-1], self.features)
+    kernel, bias = nn.dtypes.promote_dtype(kernel, bias, dtype=self.dtype)
+    return layer_norm_dense(x, *norm, kernel, bias, LN_EPS, jnp.dtype(self.dtype),
+                            matmul.dot_general(self.matmul_dtype))
+
+
+class ScaledDense(nn.Module):
+  """`nn.Dense(features)(activation(a)) * gamma` with nn.Dense's parameters and
+  the gradient of msjax.models.scaled_dense (it keeps only a)."""
+  features: int
+  activation: Any = None
+  dtype: Any = jnp.float32
+  matmul_dtype: Any = None
+
+  @nn.compact
+  def __call__(self, a, gamma):  # [..., k], [features] -> [..., features]
+    kernel, bias = _dense_parameters(self, a.shape[-1], self.features)
+    a, kernel, bias, gamma = nn.dtypes.promote_dtype(a, kernel, bias, gamma, dtype=self.dtype)
+    return scaled_dense(a, kernel, bias, gamma, self.activation, matmul.dot_general(self.matmul_dtype))
+
+
+class Mlp(nn.Module):
+  hidden: int
+  dtype: Any = jnp.float32
+  matmul_dtype: Any = None
+
+  @nn.compact
+  def __call__(self, x, norm, gamma):  # [B, N, D], norm2's (scale, bias), the LayerScale after fc2 [D]
+    h = NormDense(self.hidden, self.dtype, self.matmul_dtype, name="fc1")(x, norm)
+    # torch's nn.GELU is exact; applied inside fc2, whose gradient then keeps h only.
+    return ScaledDense(x.shape[-1], exact_gelu, self.dtype, self.matmul_dtype, name="fc2")(h, gamma)
+
+
+class SwiGLU(nn.Module):
+  """DINOv2's SwiGLUFFNFused (vitg): w12 holds both halves, gate first."""
+  hidden: int
+  dtype: Any = jnp.float32
+  matmul_dtype: Any = None
+
+  @nn.compact
+  def __call__(self, x):
+    h = dense(2 * self.hidden, "w12", self.dtype, self.matmul_dtype)(x)
+    gate, up = jnp.split(h, 2, axis=-1)
+    return dense(x.shape[-1], "w3", self.dtype, self.matmul_dtype)(nn.silu(gate) * up)
+
+
+class LayerScale(nn.Module):
+  """DINOv2's LayerScale parameter: `__call__(width)` -> gamma `[width]`,
+  which the branch's last Dense layer multiplies by (ScaledDense)."""
+  init_value: float = 1.0
+
+  @nn.compact
+  def __call__(self, width: int):
+    return self.param("gamma", nn.initializers.constant(self.init_value), (width,), jnp.float32)
+
+
+class Block(nn.Module):
+  heads: int
+  mlp_ratio: float
+  ffn: str = "mlp"
+  dtype: Any = jnp.float32
+  attention: str = "xla"
+  matmul_dtype: Any = None
+
+  @nn.compact
+  def __call__(self, x):  # [B, N, D]
+    if self.attention != "xla":
+      raise ValueError(f"model config attention {self.attention!r}: impl 'cpu' runs msjax's own "
+                       f"attention kernel; use attention='xla' (the default) or impl='reference'")
+    d = x.shape[-1]
+    # The norms are applied inside the Dense layers after them (NormDense).
+    norm = lambda name: LayerNormWeights(name=name)(d)
+    x = x + Attention(self.heads, self.dtype, self.matmul_dtype, name="attn")(
+        x, norm("norm1"), LayerScale(name="ls1")(d))
+    if self.ffn == "swiglu":
+      ffn = SwiGLU(swiglu_hidden(d, self.mlp_ratio), self.dtype, self.matmul_dtype, name="mlp")
+      normed = layer_norm(x, *norm("norm2"), LN_EPS, jnp.dtype(self.dtype))
+      return x + ffn(normed) * LayerScale(name="ls2")(d).astype(x.dtype)
+    mlp = Mlp(int(d * self.mlp_ratio), self.dtype, self.matmul_dtype, name="mlp")
+    return x + mlp(x, norm("norm2"), LayerScale(name="ls2")(d))
+
+
+class DINOv2(vit.DINOv2):
+  """msjax/models/vit.py's DINOv2 with the fused Block and LayerNorm above."""
+
+  def block_class(self):
+    return Block
+
+  def norm_class(self):
+    return LayerNorm

@@ -1,0 +1,60 @@
+"""Which implementation of the encoder and the heads a model runs (`model.impl`).
+
+- "reference": msjax/models/vit.py and dpt.py, stock Flax: what TPUs and GPUs run.
+- "cpu": msjax/kernels/model/, the same networks with the same parameters,
+  shaped for a CPU: msjax's C++ kernels, banded output layers, fused units
+  and the custom gradients they need. Equal to the reference to float32
+  rounding (tests/test_impl_parity.py).
+- "auto": "cpu" when every device is a CPU and msjax.kernels imports, else
+  "reference".
+
+This module is the one place models/ reaches into msjax/kernels/; without
+that package, "reference" and "auto" still work.
+"""
+
+from __future__ import annotations
+
+import jax
+
+from msjax.models import dpt, vit
+
+IMPLS = ("auto", "reference", "cpu")
+
+
+def _cpu_modules():
+  from msjax.kernels.model import dpt as cpu_dpt  # pylint: disable=import-outside-toplevel
+  from msjax.kernels.model import vit as cpu_vit  # pylint: disable=import-outside-toplevel
+  return cpu_vit.DINOv2, cpu_dpt.DPTHead
+
+
+def cpu_available() -> bool:
+  """Whether msjax's CPU form of the model can be imported."""
+  try:
+    _cpu_modules()
+  except ImportError:
+    return False
+  return True
+
+
+def resolve(impl: str, devices=None) -> str:
+  """"reference" or "cpu" for a config's `impl` on `devices` (default: jax.devices())."""
+  if impl not in IMPLS:
+    raise ValueError(f"model config impl {impl!r}: expected one of {IMPLS}")
+  if impl != "auto":
+    return impl
+  devices = jax.devices() if devices is None else devices
+  on_cpu = all(device.platform == "cpu" for device in devices)
+  return "cpu" if on_cpu and cpu_available() else "reference"
+
+
+def modules(impl: str):
+  """(encoder class, head class) of a resolved `impl`."""
+  if impl == "reference":
+    return vit.DINOv2, dpt.DPTHead
+  if impl == "cpu":
+    try:
+      return _cpu_modules()
+    except ImportError as error:
+      raise ValueError(f"model config impl 'cpu': msjax's CPU kernels cannot be imported ({error}); "
+                       f"use impl='reference'") from None
+  raise ValueError(f"model impl {impl!r}: expected 'reference' or 'cpu' (resolve 'auto' first)")
