@@ -33,7 +33,7 @@ import torch
 from msjax import xla_options
 from msjax.kernels import attention as cpu_attention
 from msjax.kernels import library
-from msjax.models import attention
+from msjax.kernels.model import attention
 
 
 def _cpu_name() -> str:

@@ -37,7 +37,7 @@ from jax import lax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from msjax import xla_options  # noqa: E402
-from msjax.models import conv  # noqa: E402
+from msjax.kernels.model import conv  # noqa: E402
 
 # (H = W, C_in, C_out, kernel side): 3x3 output_conv2_0 at 518, output_conv1 at
 # 296, refinenet1's units at 148, refinenet2's at 74; 1x1 output_conv2_2 at 518

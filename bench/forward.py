@@ -43,7 +43,8 @@ from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, D
 from msjax import xla_options
 from msjax.convert import dav2
 from msjax.kernels import conv as cpu_conv
-from msjax.models import ANCHORS, ENCODERS, HEADS, attention, build_model, output_layers
+from msjax.kernels.model import attention, output_layers
+from msjax.models import ANCHORS, ENCODERS, HEADS, build_model
 
 MATMUL_SIDE = 2048
 

@@ -28,7 +28,7 @@ import ml_collections
 import numpy as np
 
 from msjax import models, parallel
-from msjax.models import output_layers
+from msjax.kernels.model import output_layers
 from msjax.train import optimizer as optimizer_lib
 from msjax.train import state as state_lib
 from msjax.train import step as step_lib

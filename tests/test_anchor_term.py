@@ -1,4 +1,4 @@
-"""msjax/models/anchor_term.py: the anchor's term computed on a small grid and
+"""msjax/kernels/model/anchor_term.py: the anchor's term computed on a small grid and
 tiled out equals the head run on the tokens with the shift added to each.
 
 - `tile_out` against a NumPy map built row by row from its row classes.
@@ -14,8 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from msjax.models import anchor_term
-from msjax.models.dpt import DPTHead
+from msjax.kernels.model import anchor_term
+from msjax.kernels.model.dpt import DPTHead
 from msjax.models.vit import PATCH
 
 

@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from msjax.models import attention
-from msjax.models.attention import softmax_attention, token_attention
+from msjax.kernels.model import attention
+from msjax.kernels.model.attention import softmax_attention, token_attention
 
 
 def reference(q, k, v):  # [B, heads, N, head_dim]; jax's API is [B, N, heads, head_dim]

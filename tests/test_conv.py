@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from jax import lax
 
-from msjax.models import conv
+from msjax.kernels.model import conv
 
 
 def numpy_kernel_gradient(x, dy, kh, kw, padding):

@@ -18,8 +18,8 @@ from jax import lax
 from msjax.kernels import attention as cpu_attention
 from msjax.kernels import conv as cpu_conv
 from msjax.kernels import library
-from msjax.models import conv, output_layers
-from msjax.models.attention import token_attention
+from msjax.kernels.model import conv, output_layers
+from msjax.kernels.model.attention import token_attention
 from test_conv import numpy_kernel_gradient
 
 # Skipped only where the CPU (or MSJAX_CPU_KERNELS=0) rules the kernels out;
@@ -195,7 +195,7 @@ def test_bfloat16_keeps_xla_attention():
 _SHARDED = """
 import jax, jax.numpy as jnp, numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
-from msjax.models.attention import token_attention
+from msjax.kernels.model.attention import token_attention
 mesh = Mesh(np.array(jax.devices()), ("data",))
 qkv = np.random.default_rng(0).normal(size=(4, 37, 3 * 2 * 16)).astype(np.float32)
 sharded = jax.device_put(qkv, NamedSharding(mesh, P("data")))
@@ -232,7 +232,7 @@ def test_a_failed_build_warns_once_and_falls_back(tmp_path):
   attention runs XLA's ops with the same values."""
   code = ("import warnings, jax, jax.numpy as jnp\n"
           "from msjax.kernels import library\n"
-          "from msjax.models.attention import token_attention\n"
+          "from msjax.kernels.model.attention import token_attention\n"
           "with warnings.catch_warnings(record=True) as caught:\n"
           "  warnings.simplefilter('always')\n"
           "  ok = [library.available(), library.available()]\n"
@@ -495,7 +495,7 @@ def test_model_conv_runs_the_forward_kernel_in_its_forward_and_input_gradient(mo
 _SHARDED_CONV = """
 import jax, jax.numpy as jnp, numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
-from msjax.models import conv, output_layers
+from msjax.kernels.model import conv, output_layers
 mesh = Mesh(np.array(jax.devices()), ("data",))
 rng = np.random.default_rng(0)
 x = rng.normal(size=(4, 13, 11, 32)).astype(np.float32)
@@ -738,7 +738,7 @@ def test_residual_unit_fuses_its_forward_and_keeps_the_plain_gradients(fused, mo
   map where the kernel runs; its values are the plain form's, and so are its
   gradients (autodiff of the plain form, not of the fused calls)."""
   monkeypatch.setattr(cpu_conv, "FUSED", fused)
-  from msjax.models import residual_unit
+  from msjax.kernels.model import residual_unit
   rng = np.random.default_rng(8)
   x = jnp.asarray(rng.normal(size=(2, 9, 70, 16)), jnp.float32)
   weights = [jnp.asarray(a, jnp.float32) for a in (rng.normal(size=(3, 3, 16, 16)) / 12, rng.normal(size=16) * 0.1,

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from msjax.models.gelu import exact_gelu
+from msjax.kernels.model.gelu import exact_gelu
 
 
 def _standard_normal_cdf(x):

@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from msjax.models import matmul
-from msjax.models.layer_norm import LayerNorm, layer_norm, layer_norm_dense
+from msjax.kernels.model import matmul
+from msjax.kernels.model.layer_norm import LayerNorm, layer_norm, layer_norm_dense
 
 
 def _inputs(shape=(2, 7, 48)):

@@ -8,8 +8,10 @@ import ml_dtypes
 import numpy as np
 import pytest
 
-from msjax.models import build_model, matmul, tiny_config
-from msjax.models.vit import DINOv2
+from msjax.kernels.model import matmul
+from msjax.models import build_model, tiny_config
+from msjax.kernels.model import vit as cpu_vit
+from msjax.models import vit
 
 DIMS = (((1,), (0,)), ((), ()))  # [m, k] x [k, n]
 
@@ -70,13 +72,14 @@ def bfloat16_dots(module, x):
           and re.search(r"\(tensor<[^>]*xbf16>, tensor<[^>]*xbf16>\) -> tensor<[^>]*xf32>", line)]
 
 
+@pytest.mark.parametrize("encoder", [vit.DINOv2, cpu_vit.DINOv2], ids=["reference", "cpu"])
 @pytest.mark.parametrize("ffn,per_block", [("mlp", 4), ("swiglu", 4)])
-def test_every_dense_layer_of_the_encoder_and_nothing_else(ffn, per_block):
+def test_every_dense_layer_of_the_encoder_and_nothing_else(ffn, per_block, encoder):
   x = jnp.zeros((1, 28, 28, 3))
   kw = dict(width=32, depth=2, heads=2, taps=(0, 1), ffn=ffn, grid=2)
   # qkv, proj and the two FFN layers of each block; not the attention products.
-  assert len(bfloat16_dots(DINOv2(**kw, matmul_dtype=jnp.bfloat16), x)) == per_block * 2
-  assert bfloat16_dots(DINOv2(**kw), x) == []
+  assert len(bfloat16_dots(encoder(**kw, matmul_dtype=jnp.bfloat16), x)) == per_block * 2
+  assert bfloat16_dots(encoder(**kw), x) == []
 
 
 def test_model_config_rejects_an_unknown_matmul_dtype():

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 from jax import lax
 
-from msjax.models import layers, output_layers
-from msjax.models.output_layers import Stage
+from msjax.models import layers
+from msjax.kernels.model import output_layers
+from msjax.kernels.model.output_layers import Stage
 
 
 def numpy_upsample(x, size):

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from msjax.models.recompute import after
+from msjax.kernels.model.recompute import after
 
 
 def test_value_is_unchanged_in_each_dtype():

@@ -9,9 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from msjax.models import matmul
-from msjax.models.gelu import exact_gelu
-from msjax.models.scaled_dense import scaled_dense
+from msjax.kernels.model import matmul
+from msjax.kernels.model.gelu import exact_gelu
+from msjax.kernels.model.scaled_dense import scaled_dense
 
 
 def numpy_gelu(x):

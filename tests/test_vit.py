@@ -12,7 +12,12 @@ import torch.nn.functional as F
 from transformers import Dinov2Backbone, Dinov2Config
 
 from msjax.convert import dav2
-from msjax.models.vit import DINOv2
+from msjax.kernels.model import vit as cpu_vit
+from msjax.models import vit
+
+# Both forms of the encoder: the reference (TPU, GPU) and the CPU one.
+ENCODERS = {"reference": vit.DINOv2, "cpu": cpu_vit.DINOv2}
+DINOv2 = vit.DINOv2
 
 WIDTH, DEPTH, HEADS = 32, 4, 2
 TAPS = (0, 2, 3)
@@ -55,11 +60,11 @@ def official_interpolation(embeddings):
   return interpolate.__get__(embeddings)
 
 
-def compare(model, params, images, offset, ffn):
+def compare(model, params, images, offset, ffn, impl):
   with torch.no_grad():
     ref = [f[:, 1:].numpy() for f in
            model(torch.from_numpy(images.transpose(0, 3, 1, 2))).feature_maps]
-  encoder = DINOv2(WIDTH, DEPTH, HEADS, TAPS, ffn=ffn, interpolate_offset=offset)
+  encoder = ENCODERS[impl](WIDTH, DEPTH, HEADS, TAPS, ffn=ffn, interpolate_offset=offset)
   ours = jax.jit(encoder.apply)({"params": params}, jnp.asarray(images))
   assert len(ours) == len(TAPS)
   b, h, w = images.shape[0], images.shape[1] // 14, images.shape[2] // 14
@@ -69,34 +74,38 @@ def compare(model, params, images, offset, ffn):
     np.testing.assert_allclose(np.asarray(f).reshape(r.shape), r, atol=1e-4)
 
 
+@pytest.mark.parametrize("impl", ENCODERS)
 @pytest.mark.parametrize("swiglu", [False, True], ids=["mlp", "swiglu"])
-def test_encoder_matches_transformers(swiglu):
+def test_encoder_matches_transformers(swiglu, impl):
   model = hf_backbone(swiglu)
   params = encoder_params(model, swiglu)
   images = np.random.default_rng(0).normal(size=(2, 70, 42, 3)).astype(np.float32)
   # transformers interpolates to the exact grid: the offset-free mapping.
-  compare(model, params, images, 0.0, "swiglu" if swiglu else "mlp")
+  compare(model, params, images, 0.0, "swiglu" if swiglu else "mlp", impl)
 
 
-def test_encoder_matches_official_interpolation(monkeypatch):
+@pytest.mark.parametrize("impl", ENCODERS)
+def test_encoder_matches_official_interpolation(monkeypatch, impl):
   model = hf_backbone(False)
   params = encoder_params(model, False)
   monkeypatch.setattr(model.embeddings, "interpolate_pos_encoding",
                       official_interpolation(model.embeddings))
   images = np.random.default_rng(1).normal(size=(1, 56, 98, 3)).astype(np.float32)
-  compare(model, params, images, 0.1, "mlp")
+  compare(model, params, images, 0.1, "mlp", impl)
 
 
-def test_remat_gives_the_same_gradients():
+@pytest.mark.parametrize("impl,policy", [("reference", "full"), ("reference", "dots_saveable"),
+                                         ("cpu", "full")])
+def test_remat_gives_the_same_gradients(impl, policy):
   params = encoder_params(hf_backbone(False), False)
   images = jnp.asarray(np.random.default_rng(2).normal(size=(1, 28, 42, 3)), jnp.float32)
 
-  def grads(remat):
-    encoder = DINOv2(WIDTH, DEPTH, HEADS, TAPS, remat=remat)
+  def grads(remat_policy):
+    encoder = ENCODERS[impl](WIDTH, DEPTH, HEADS, TAPS, remat_policy=remat_policy)
     loss = lambda p: sum(jnp.sum(f ** 2) for f in encoder.apply({"params": p}, images))
     return jax.jit(jax.grad(loss))(params)
 
-  plain, remat = grads(False), grads(True)
+  plain, remat = grads("none"), grads(policy)
   for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(remat)):
     # float32 sums in another order (XLA fuses the recomputed blocks differently)
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
