@@ -1,17 +1,23 @@
-"""Two settings of one msjax module attribute or XLA option, the train step (or a forward) under each, in one process.
+"""Two settings of one model config key or XLA option, the train step (or a forward) under each, in one process.
 
-  .venv/bin/python bench/ab_setting.py msjax.models.conv.MIN_CHUNKS 4 1
+  .venv/bin/python bench/ab_setting.py model.cpu_kernels.winograd True False
                                        [--rounds 12] [--size 518] [--batch 2]
                                        [--program train|forward|auto|multi_anchor]
+  .venv/bin/python bench/ab_setting.py model.impl cpu reference --program forward
   .venv/bin/python bench/ab_setting.py xla:xla_cpu_experimental_ynn_fusion_type \
                                        default LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT
 
-Sets the attribute to the first value and compiles bench/train_step.py's msjax
-step (`--program forward`: the one-anchor Metric-Solver forward, batch 1 by
-default; `auto`: its `auto_heads`; `multi_anchor`: both heads for every anchor), then does the same with the second value. Between the builds it calls
-`jax.clear_caches()`: jax caches the traces of custom_vjp rules, and without
-the call the second build compiled the first's program. It then warms up
-both and times them alternately, step by step: A, B, A, B, ...
+Builds bench/train_step.py's msjax step (`--program forward`: the
+one-anchor Metric-Solver forward, batch 1 by default; `auto`: its
+`auto_heads`; `multi_anchor`: both heads for every anchor) with the first
+value, then with the second, warms up both and times them alternately, step
+by step: A, B, A, B, ...
+
+A `model.KEY` setting is a model config key (msjax/models/variants.py:
+`model.impl`, `model.matmul_dtype`, ...); `model.cpu_kernels.FIELD` is a
+field of the CPU form's options (msjax/kernels/options.py's KernelOptions:
+which kernels run, the band and chunk sizes, the Winograd thresholds). A
+value is a Python literal where it parses as one, else the text.
 
 Paired steps see the same machine state. On the noisy 2-core VM of
 2026-12-18 one program's step ranged over 7.6-9.6 s within minutes. The
@@ -25,19 +31,15 @@ msjax's jit gives it (`msjax.xla_options`), and a value replaces msjax's for
 that option. XLA's own default of `xla_cpu_experimental_ynn_fusion_type` is
 LIBRARY_FUSION_TYPE_REDUCE,LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT,LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION.
 
-Only attributes read when the step is traced can change anything: module
-constants read inside functions, not default arguments. `same_program` in
-the output says whether the two compiled programs were the same text. If
-they were, the setting did nothing.
+`same_program` in the output says whether the two compiled programs were
+the same text. If they were, the setting did nothing.
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
-import contextlib
 import hashlib
-import importlib
 import json
 import os
 import statistics
@@ -47,22 +49,26 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
-def _module_setting(attribute, a, b):
-  """(module, attribute name, {"a": value, "b": value}) for module.path.NAME."""
-  module_name, _, name = attribute.rpartition(".")
+def _value(text: str):
+  """A setting's value: a Python literal where the text is one, else the text."""
   try:
-    module = importlib.import_module(module_name)
-  except ImportError as error:
-    raise SystemExit(f"bench/ab_setting.py: {attribute}: cannot import {module_name!r} ({error})")
-  if not hasattr(module, name):
-    raise SystemExit(f"bench/ab_setting.py: {attribute}: {module_name} has no attribute {name!r}")
-  values = {}
-  for label, text in (("a", a), ("b", b)):
-    try:
-      values[label] = ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-      raise SystemExit(f"bench/ab_setting.py: value {text!r} of {label}: not a Python literal")
-  return module, name, values
+    return ast.literal_eval(text)
+  except (ValueError, SyntaxError):
+    return text
+
+
+def _model_overrides(setting: str, value) -> dict:
+  """The model config overrides of `model.KEY` or `model.cpu_kernels.FIELD` = value."""
+  from msjax import models
+
+  path = setting.split(".")
+  known = models.model_config("metric_solver", "vits")
+  if len(path) == 2 and path[1] in known:
+    return {path[1]: value}
+  if len(path) == 3 and path[1] == "cpu_kernels":
+    return {"cpu_kernels": {path[2]: value}}
+  raise SystemExit(f"bench/ab_setting.py: {setting}: expected model.KEY (one of {sorted(known)}), "
+                   f"model.cpu_kernels.FIELD or xla:OPTION")
 
 
 def _option_value(text: str):
@@ -72,33 +78,19 @@ def _option_value(text: str):
   return int(text) if text.lstrip("-").isdigit() else text
 
 
-@contextlib.contextmanager
-def _set(setting):
-  """Sets (module, name, value) for the duration; None sets nothing."""
-  if setting is None:
-    yield
-    return
-  module, name, value = setting
-  original = getattr(module, name)
-  setattr(module, name, value)
-  try:
-    yield
-  finally:
-    setattr(module, name, original)
-
-
-def _forward_program(size: int, batch: int, program: str):
+def _forward_program(size: int, batch: int, program: str, model_overrides: dict):
   """(jitted forward, its inputs): the Metric-Solver vits forward with random
   weights at anchor index 3 (10 m), its `auto_heads` (every anchor's near
   head and the largest anchor's far head) or its `multi_anchor` (both heads
-  for every anchor), compiled with msjax's options."""
+  for every anchor), compiled with msjax's options; the model config with
+  `model_overrides`."""
   import jax
   import jax.numpy as jnp
   import numpy as np
 
   from msjax import models, xla_options
 
-  model = models.build_model(models.model_config("metric_solver", "vits"))
+  model = models.build_model(models.model_config("metric_solver", "vits", **model_overrides))
   x = jnp.asarray(np.random.default_rng(0).normal(size=(batch, size, size, 3)), jnp.float32)
   anchor = jnp.full((batch,), 3, jnp.int32)
   params = jax.jit(model.init)(jax.random.key(0), x, anchor)["params"]
@@ -112,8 +104,9 @@ def _forward_program(size: int, batch: int, program: str):
 
 def main() -> int:
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  parser.add_argument("attribute", help="module.path.NAME (e.g. msjax.models.conv.MIN_CHUNKS) or xla:OPTION")
-  parser.add_argument("a", help="the first value: a Python literal, or for xla: the option's text or default")
+  parser.add_argument("setting", help="model.KEY, model.cpu_kernels.FIELD (e.g. model.cpu_kernels.winograd) "
+                                      "or xla:OPTION")
+  parser.add_argument("a", help="the first value: a Python literal or text, or for xla: the option's text or default")
   parser.add_argument("b", help="the second value")
   parser.add_argument("--rounds", type=int, default=12, help="timed pairs of steps")
   parser.add_argument("--size", type=int, default=518)
@@ -127,28 +120,29 @@ def main() -> int:
 
   import train_step  # bench/train_step.py: the step it times against PyTorch
 
-  if args.attribute.startswith("xla:"):
-    option = args.attribute[len("xla:"):]
+  if args.setting.startswith("xla:"):
+    option = args.setting[len("xla:"):]
     values = {"a": _option_value(args.a), "b": _option_value(args.b)}
-    builds = {label: ({} if value == "default" else {option: value}, None) for label, value in values.items()}
+    builds = {label: ({} if value == "default" else {option: value}, {}) for label, value in values.items()}
+  elif args.setting.startswith("model."):
+    values = {"a": _value(args.a), "b": _value(args.b)}
+    builds = {label: ({}, _model_overrides(args.setting, value)) for label, value in values.items()}
   else:
-    module, name, values = _module_setting(args.attribute, args.a, args.b)
-    builds = {label: ({}, (module, name, value)) for label, value in values.items()}
+    raise SystemExit(f"bench/ab_setting.py: {args.setting}: expected model.KEY, model.cpu_kernels.FIELD "
+                     f"or xla:OPTION")
 
   runs, programs = {}, {}
-  for label, (compiler_options, setting) in builds.items():
-    with _set(setting):
-      jax.clear_caches()
+  for label, (compiler_options, model_overrides) in builds.items():
+    try:
       if args.program == "train":
-        step, state, batch = train_step.msjax_program(args.size, args.batch)
+        step, state, batch = train_step.msjax_program(args.size, args.batch, **model_overrides)
         inputs = (state, batch)
       else:
-        step, inputs = _forward_program(args.size, args.batch, args.program)
-      try:
-        compiled = step.lower(*inputs).compile(compiler_options=compiler_options)
-      except Exception as error:  # XLA reports a bad option as a generic error
-        raise SystemExit(f"bench/ab_setting.py: {args.attribute} = {values[label]!r}: "
-                         f"{str(error).splitlines()[0]}")
+        step, inputs = _forward_program(args.size, args.batch, args.program, model_overrides)
+      compiled = step.lower(*inputs).compile(compiler_options=compiler_options)
+    except Exception as error:  # XLA reports a bad option as a generic error; the config, a ValueError
+      raise SystemExit(f"bench/ab_setting.py: {args.setting} = {values[label]!r}: "
+                       f"{str(error).splitlines()[0]}")
     programs[label] = hashlib.sha256(compiled.as_text().encode()).hexdigest()[:16]
     holder = {"inputs": inputs}
 
@@ -173,7 +167,7 @@ def main() -> int:
       times[label].append(time.perf_counter() - started)
   median = {label: statistics.median(samples) for label, samples in times.items()}
   print(json.dumps(dict(
-      benchmark="ab_setting", program=args.program, attribute=args.attribute, values=values,
+      benchmark="ab_setting", program=args.program, setting=args.setting, values=values,
       size=args.size, batch=args.batch,
       rounds=args.rounds, median_step_s=median, b_over_a=median["b"] / median["a"],
       median_paired_a_minus_b_s=statistics.median(a - b for a, b in zip(times["a"], times["b"])),

@@ -5,7 +5,7 @@ PyTorch's `scaled_dot_product_attention`.
                                       [--backward]
 
 The msjax sides (`msjax/kernels/attention_cpu.cc`, and the same
-`token_attention` forward with `msjax.kernels.attention.ENABLED = False`)
+`token_attention` forward with `KernelOptions(attention_forward=False)`)
 take the fused qkv projection `[B, N, 3 * heads * head_dim]` and return the
 merged heads and the log-sum-exp, as the ViT blocks call them; they alternate
 call by call. `--backward` times the forward and the backward together
@@ -31,9 +31,9 @@ import numpy as np
 import torch
 
 from msjax import xla_options
-from msjax.kernels import attention as cpu_attention
 from msjax.kernels import library
 from msjax.kernels.model import attention
+from msjax.kernels.options import KernelOptions
 
 
 def _cpu_name() -> str:
@@ -42,14 +42,13 @@ def _cpu_name() -> str:
 
 
 def _compiled(enabled: bool, qkv, d_out, heads: int, backward: bool):
-  cpu_attention.ENABLED = enabled
-  jax.clear_caches()  # the trace of _token_forward is cached per setting otherwise
+  options = KernelOptions(attention_forward=enabled, attention_backward=enabled)
   if backward:
     def fn(qkv, d_out):
-      out, vjp = jax.vjp(lambda x: attention.token_attention(x, heads), qkv)
+      out, vjp = jax.vjp(lambda x: attention.token_attention(x, heads, options), qkv)
       return out, vjp(d_out)[0]
   else:
-    fn = lambda qkv, d_out: attention._token_forward(qkv, heads, True)
+    fn = lambda qkv, d_out: attention._token_forward(qkv, heads, options)
   compiled = jax.jit(fn, compiler_options=xla_options.compiler_options()).lower(qkv, d_out).compile()
   assert ("msjax_token_attention_forward" in compiled.as_text()) == enabled
   assert ("msjax_token_attention_backward" in compiled.as_text()) == (enabled and backward)
@@ -75,7 +74,6 @@ def main() -> int:
   d_out = rng.normal(size=(b, n, h * d)).astype(np.float32)
   programs = {"msjax_kernel": _compiled(True, qkv, d_out, h, args.backward),
               "msjax_xla": _compiled(False, qkv, d_out, h, args.backward)}
-  cpu_attention.ENABLED = True
   calls = {name: (lambda c=c: jax.block_until_ready(c(qkv, d_out))) for name, c in programs.items()}
   times = {name: [] for name in calls}
   for i in range(args.runs + 2):

@@ -30,7 +30,6 @@ import os
 import platform
 import statistics
 import time
-from unittest import mock
 
 import flax
 import jax
@@ -42,8 +41,7 @@ from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, D
 
 from msjax import xla_options
 from msjax.convert import dav2
-from msjax.kernels import conv as cpu_conv
-from msjax.kernels.model import attention, output_layers
+from msjax.kernels.options import KernelOptions
 from msjax.models import ANCHORS, ENCODERS, HEADS, build_model
 
 MATMUL_SIDE = 2048
@@ -89,14 +87,41 @@ def matmul_gflops(runs: int) -> float:
 
 
 def flops(fn, params, x) -> float:
-  """XLA's FLOP count of one call of the jitted `fn`, traced afresh with the
-  attention batched over heads, the heads' output layers unrolled
-  (`attention.batched_heads`, `output_layers.unrolled`: XLA counts the
-  body of a loop once) and XLA's convs (it counts no custom call's work)."""
-  with attention.batched_heads(), output_layers.unrolled(), mock.patch.object(cpu_conv, "ENABLED", False):
-    cost = jax.jit(lambda *a: fn.__wrapped__(*a)).lower(params, x).compile().cost_analysis()
+  """XLA's FLOP count of one call of the jitted `fn`, a program built with
+  `KernelOptions.for_cost_analysis()`: the attention batched over heads, the
+  heads' output layers unrolled (XLA counts a loop's body once) and XLA's
+  ops (it counts no custom call's work); the same arithmetic as the timed one."""
+  cost = fn.lower(params, x).compile().cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
   return float(cost.get("flops", float("nan")))
+
+
+def msjax_programs(config, params, cpu_kernels=None):
+  """{side: (jitted fn, its params)} of msjax's sides for DAv2's `config` and
+  `params`, the CPU form's options overridden by `cpu_kernels`."""
+  # transformers resizes position embeddings without DINOv2's offset.
+  model = build_model(dict(config, interpolate_offset=0.0, cpu_kernels=cpu_kernels))
+  jit = functools.partial(jax.jit, compiler_options=xla_options.compiler_options())
+  forward = jit(lambda p, x: model.apply({"params": p}, x)["depth"])
+  params = jax.device_put(flax.core.freeze(params))
+  solver_params, solver_config = dav2.metric_solver_from_dav2(params, config, anchors=ANCHORS)
+  solver = build_model(dict(solver_config, cpu_kernels=cpu_kernels))
+  solver_bf16 = build_model(dict(solver_config, matmul_dtype="bfloat16", cpu_kernels=cpu_kernels))
+  solver_params = jax.device_put(flax.core.freeze(solver_params))
+  near_far = lambda out: (out["near"], out["mask_logit"], out["far"])
+  return {
+      "one_head": (forward, params),
+      "metric_solver": (jit(lambda p, x: near_far(solver.apply(
+          {"params": p}, x, jnp.full((x.shape[0],), 3, jnp.int32)))), solver_params),
+      "multi_anchor": (jit(lambda p, x: near_far(solver.apply(
+          {"params": p}, x, method="multi_anchor"))), solver_params),
+      "auto": (jit(lambda p, x: near_far(solver.apply(
+          {"params": p}, x, method="auto_heads"))), solver_params),
+      "metric_solver_bf16": (jit(lambda p, x: near_far(solver_bf16.apply(
+          {"params": p}, x, jnp.full((x.shape[0],), 3, jnp.int32)))), solver_params),
+      "auto_bf16": (jit(lambda p, x: near_far(solver_bf16.apply(
+          {"params": p}, x, method="auto_heads"))), solver_params),
+  }
 
 
 def main():
@@ -115,29 +140,7 @@ def main():
 
   reference = transformers_model(args.encoder)
   params, config = dav2.params_from_hf(reference.state_dict(), relative=False, max_depth=20)
-  # transformers resizes position embeddings without DINOv2's offset.
-  model = build_model(dict(config, interpolate_offset=0.0))
-  jit = functools.partial(jax.jit, compiler_options=xla_options.compiler_options())
-  forward = jit(lambda p, x: model.apply({"params": p}, x)["depth"])
-  params = jax.device_put(flax.core.freeze(params))
-  solver_params, solver_config = dav2.metric_solver_from_dav2(params, config, anchors=ANCHORS)
-  solver = build_model(solver_config)
-  solver_bf16 = build_model(dict(solver_config, matmul_dtype="bfloat16"))
-  solver_params = jax.device_put(flax.core.freeze(solver_params))
-  near_far = lambda out: (out["near"], out["mask_logit"], out["far"])
-  programs = {
-      "one_head": (forward, params),
-      "metric_solver": (jit(lambda p, x: near_far(solver.apply(
-          {"params": p}, x, jnp.full((x.shape[0],), 3, jnp.int32)))), solver_params),
-      "multi_anchor": (jit(lambda p, x: near_far(solver.apply(
-          {"params": p}, x, method="multi_anchor"))), solver_params),
-      "auto": (jit(lambda p, x: near_far(solver.apply(
-          {"params": p}, x, method="auto_heads"))), solver_params),
-      "metric_solver_bf16": (jit(lambda p, x: near_far(solver_bf16.apply(
-          {"params": p}, x, jnp.full((x.shape[0],), 3, jnp.int32)))), solver_params),
-      "auto_bf16": (jit(lambda p, x: near_far(solver_bf16.apply(
-          {"params": p}, x, method="auto_heads"))), solver_params),
-  }
+  programs = msjax_programs(config, params)
 
   images = np.random.default_rng(0).normal(size=(args.batch, args.size, args.size, 3))
   images = images.astype(np.float32)
@@ -180,7 +183,8 @@ def main():
   peak = matmul_gflops(args.runs)
 
   median = {name: statistics.median(t) for name, t in times.items()}
-  flop_count = {name: flops(*programs[name], x_jax) for name in compiled}
+  counted = msjax_programs(config, params, dict(KernelOptions.for_cost_analysis().overrides()))
+  flop_count = {name: flops(*counted[name], x_jax) for name in compiled}
   achieved = {name: flop_count[name] / median[name] / 1e9 for name in flop_count}
   result = {
       "benchmark": "forward",

@@ -28,7 +28,6 @@ import ml_collections
 import numpy as np
 
 from msjax import models, parallel
-from msjax.kernels.model import output_layers
 from msjax.train import optimizer as optimizer_lib
 from msjax.train import state as state_lib
 from msjax.train import step as step_lib
@@ -51,11 +50,10 @@ def _median_s(fn, runs: int) -> tuple[float, list]:
 
 
 def _flops(lower) -> float:
-  """XLA's FLOP count of `lower()`'s program, traced afresh with the heads'
-  output layers' forward unrolled (`output_layers.unrolled`: XLA counts a
-  loop's body once; the backward's loop is still counted once)."""
-  with output_layers.unrolled():
-    cost = lower().compile().cost_analysis()
+  """XLA's FLOP count of `lower()`'s program: on a GPU or TPU the model is
+  the reference (`model.impl` "auto"), stock ops without loops, whose FLOPs
+  XLA's cost analysis counts in full."""
+  cost = lower().compile().cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
   return float(cost.get("flops", float("nan")))
 

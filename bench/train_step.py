@@ -50,8 +50,9 @@ def msjax_step(size: int, batch: int, remat: bool = False, matmul_dtype: str = "
   return run
 
 
-def msjax_program(size: int, batch: int, remat: bool = False, matmul_dtype: str = "float32"):
-  """(the jitted train step, a train state, a global batch) of msjax's step."""
+def msjax_program(size: int, batch: int, remat: bool = False, matmul_dtype: str = "float32", **model_overrides):
+  """(the jitted train step, a train state, a global batch) of msjax's step;
+  `model_overrides`: model config keys (bench/ab_setting.py's settings)."""
   import jax
   import ml_collections
 
@@ -60,7 +61,8 @@ def msjax_program(size: int, batch: int, remat: bool = False, matmul_dtype: str 
   from msjax.train import state as state_lib
   from msjax.train import step as step_lib
 
-  model_config = models.model_config("metric_solver", "vits", remat=remat, matmul_dtype=matmul_dtype)
+  model_config = models.model_config("metric_solver", "vits", remat_policy="full" if remat else "none",
+                                     matmul_dtype=matmul_dtype, **model_overrides)
   model = models.build_model(model_config)
   optimizer, _ = optimizer_lib.make_optimizer(
       ml_collections.ConfigDict(dict(lr=5e-6, head_lr_multiplier=10.0, weight_decay=0.01)), total_steps=1000)

@@ -4,7 +4,7 @@ block's attention forward and backward on CPU.
 `token_attention_forward(qkv, heads)` takes the fused qkv projection
 `[..., N, 3 * heads * head_dim]` (float32; head_dim a multiple of 16) and
 returns the output `[..., N, heads * head_dim]` and the log-sum-exp
-`[..., heads, N, 1]`, what msjax/models/attention.py's per-head forward
+`[..., heads, N, 1]`, what msjax/kernels/model/attention.py's per-head forward
 returns after its split and merge of the heads.
 `token_attention_backward(qkv, out, log_sum_exp, d_out, heads)` returns
 qkv's gradient, what that module's per-head backward returns. Only where
@@ -26,16 +26,12 @@ import numpy as np
 from msjax.kernels import library
 from msjax.kernels.batched import batched
 
-# Read when a program is traced: False keeps XLA's ops (an A/B in one
-# process). BACKWARD alone keeps XLA's backward behind the kernel's forward.
-ENABLED = True
-BACKWARD = True
-
 
 def supported(qkv, heads: int) -> bool:
-  """Whether the kernel runs this qkv: float32, head_dim a multiple of 16,
-  a CPU backend and the library built (`ENABLED` read each time)."""
-  return (ENABLED and jax.default_backend() == "cpu" and qkv.dtype == jnp.float32 and qkv.ndim >= 3
+  """Whether the kernels can run this qkv: float32, head_dim a multiple of
+  16, a CPU backend and the library built. Whether they do is the caller's
+  choice (msjax/kernels/options.py's `attention_forward`, `attention_backward`)."""
+  return (jax.default_backend() == "cpu" and qkv.dtype == jnp.float32 and qkv.ndim >= 3
           and qkv.shape[-1] % (3 * heads) == 0 and (qkv.shape[-1] // (3 * heads)) % 16 == 0
           and library.available())
 

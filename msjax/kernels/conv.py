@@ -14,7 +14,7 @@ value), any other the direct kernel.
 `kernel_gradient(x, dy, kernel_shape, padding)` takes x `[..., H, W, C_in]`
 and the output gradient dy `[..., Ho, Wo, C_out]` (float32) and returns dK
 `[kh, kw, C_in, C_out]`, summed over the leading axes: what
-msjax/models/conv.py's XLA form returns. The kernel writes each image's dK
+msjax/kernels/model/conv.py's XLA form returns. The kernel writes each image's dK
 and the sum is XLA's, so that in a batch-sharded jit each device runs its
 own images and the sum is one all-reduce of dK (msjax/kernels/batched.py).
 
@@ -33,14 +33,7 @@ import numpy as np
 
 from msjax.kernels import library
 from msjax.kernels.batched import batched
-
-ENABLED = True  # read when a program is traced: False keeps XLA's ops for both (an A/B in one process)
-FORWARD = True  # the same for the forward kernel alone
-WINOGRAD = True  # the same for the Winograd form of 3x3 and 3x1 convs (False: the direct forward kernel)
-WINOGRAD_MAX_CHANNELS = 128  # more input channels keep the direct kernel
-WINOGRAD_WIDE = 64  # outputs at least this wide take 4x4 output tiles, narrower ones 2x2
-UPSAMPLE_OUTPUT = True  # the same for `upsample_output` (False: the caller's unfused ops)
-FUSED = True  # the same for `fused_forward`
+from msjax.kernels.options import KernelOptions
 
 # G of F(m x m, 3 x 3), the kernel's transform U = G K G^T (its B^T and A^T
 # are in conv_winograd_cpu.cc), on the same points.
@@ -57,25 +50,27 @@ def _runs(x, kernel_shape: Sequence[int], padding) -> bool:
           and library.available())
 
 
-def forward_supported(x, kernel, padding) -> bool:
-  """Whether the forward kernel runs: float32 x and kernel, C_out a multiple
-  of 16, padding that is not negative, a CPU backend and the library built."""
-  return ENABLED and FORWARD and kernel.dtype == jnp.float32 and _runs(x, kernel.shape, padding)
+def forward_supported(x, kernel, padding, options: KernelOptions = KernelOptions()) -> bool:
+  """Whether the forward kernel runs: `options.conv_forward`, float32 x and
+  kernel, C_out a multiple of 16, padding that is not negative, a CPU
+  backend and the library built."""
+  return options.conv_forward and kernel.dtype == jnp.float32 and _runs(x, kernel.shape, padding)
 
 
-def winograd_supported(x, kernel, padding) -> bool:
+def winograd_supported(x, kernel, padding, options: KernelOptions = KernelOptions()) -> bool:
   """Whether the Winograd kernel can run: where the forward kernel runs, for
   a 3x3 or 3x1 kernel with C_in a multiple of 8."""
   return (kernel.shape[:2] in ((3, 3), (3, 1)) and kernel.shape[2] % 8 == 0
-          and forward_supported(x, kernel, padding))
+          and forward_supported(x, kernel, padding, options))
 
 
-def winograd_tile(x, kernel, padding) -> int:
+def winograd_tile(x, kernel, padding, options: KernelOptions = KernelOptions()) -> int:
   """The output tile m of the Winograd form F(m x m, 3 x 3) that `forward`
-  runs by default, or 0 for the direct kernel: Winograd where it can run,
-  with at most `WINOGRAD_MAX_CHANNELS` input channels; m = 4 for a 3x1
-  kernel (tiles of m rows by 1 column, F(m, 3) down the rows) and for a 3x3
-  one with outputs at least `WINOGRAD_WIDE` wide, else 2.
+  runs by default, or 0 for the direct kernel: Winograd where it can run and
+  `options.winograd`, with at most `options.winograd_max_channels` input
+  channels; m = 4 for a 3x1 kernel (tiles of m rows by 1 column, F(m, 3)
+  down the rows) and for a 3x3 one with outputs at least
+  `options.winograd_wide` wide, else 2.
 
   Measured here (bench/conv_winograd.py, batch 1 and 8), against the direct
   kernel: m = 4 took 0.3-0.6x its time at the heads' maps of 148x148 and
@@ -90,10 +85,11 @@ def winograd_tile(x, kernel, padding) -> int:
   direct kernel's time with m = 4, and 0.85x at batch 8 and 296 columns,
   where writing the output is most of it.
   """
-  if not (WINOGRAD and kernel.shape[2] <= WINOGRAD_MAX_CHANNELS and winograd_supported(x, kernel, padding)):
+  if not (options.winograd and kernel.shape[2] <= options.winograd_max_channels
+          and winograd_supported(x, kernel, padding, options)):
     return 0
   out_width = x.shape[-2] + sum(padding[1]) - kernel.shape[1] + 1
-  return 4 if kernel.shape[1] == 1 or out_width >= WINOGRAD_WIDE else 2
+  return 4 if kernel.shape[1] == 1 or out_width >= options.winograd_wide else 2
 
 
 def winograd_kernel(kernel, tile: int):
@@ -105,28 +101,29 @@ def winograd_kernel(kernel, tile: int):
   return jnp.einsum("ai,ijcd,bj->abcd", g, kernel, g, precision=jax.lax.Precision.HIGHEST)
 
 
-def supported(x, dy, kernel_shape: Sequence[int], padding) -> bool:
-  """Whether the kernel gradient runs: float32, kw * C_in a multiple of 6,
-  C_out of 16, padding that is not negative, a CPU backend and the library built."""
+def supported(x, dy, kernel_shape: Sequence[int], padding, options: KernelOptions = KernelOptions()) -> bool:
+  """Whether the kernel gradient runs: `options.conv_kernel_gradient`,
+  float32, kw * C_in a multiple of 6, C_out of 16, padding that is not
+  negative, a CPU backend and the library built."""
   kh, kw, c_in, c_out = kernel_shape
-  return ENABLED and dy.dtype == jnp.float32 and (kw * c_in) % 6 == 0 and _runs(x, kernel_shape, padding)
+  return options.conv_kernel_gradient and dy.dtype == jnp.float32 and (kw * c_in) % 6 == 0 and _runs(x, kernel_shape, padding)
 
 
-def forward(x, kernel, padding, tile: int | None = None):
+def forward(x, kernel, padding, tile: int | None = None, options: KernelOptions = KernelOptions()):
   """A stride-1 conv with explicit padding ((top, bottom), (left, right)):
   x `[..., H, W, C_in]`, kernel `[kh, kw, C_in, C_out]` -> `[..., Ho, Wo, C_out]`.
 
   `tile`: the Winograd kernel with m x m output tiles (2 or 4), or 0 for the
-  direct kernel; None (the default) takes `winograd_tile`'s choice."""
+  direct kernel; None (the default) takes `winograd_tile`'s choice for `options`."""
   library.require()
   (top, bottom), (left, right) = ((int(a), int(b)) for a, b in padding)
   kh, kw = kernel.shape[:2]
   out = (x.shape[-3] + top + bottom - kh + 1, x.shape[-2] + left + right - kw + 1)
   if min(out) <= 0:
     raise ValueError(f"conv: x {x.shape} with kernel {kernel.shape} and padding {padding} has no output")
-  tile = winograd_tile(x, kernel, padding) if tile is None else tile
+  tile = winograd_tile(x, kernel, padding, options) if tile is None else tile
   if tile:
-    if tile not in _WINOGRAD_G or not winograd_supported(x, kernel, padding):
+    if tile not in _WINOGRAD_G or not winograd_supported(x, kernel, padding, options):
       raise ValueError(f"conv: no Winograd form with {tile}x{tile} tiles for x {x.shape}, kernel {kernel.shape}: "
                        "it takes 2 or 4, a 3x3 or 3x1 float32 kernel, C_in a multiple of 8 and C_out of 16")
     # The kernel's transform is plain JAX: under a vmap over kernels it is batched with them.
@@ -135,33 +132,36 @@ def forward(x, kernel, padding, tile: int | None = None):
   return _vmappable_forward(out, kernel.shape[-1], top, left)(x, kernel)
 
 
-def fused_supported(x, kernel, padding) -> bool:
-  """Whether `fused_forward` runs: where `forward` would run the Winograd form."""
-  return FUSED and winograd_tile(x, kernel, padding) > 0
+def fused_supported(x, kernel, padding, options: KernelOptions = KernelOptions()) -> bool:
+  """Whether `fused_forward` runs: `options.fused_residual_unit`, where
+  `forward` would run the Winograd form."""
+  return options.fused_residual_unit and winograd_tile(x, kernel, padding, options) > 0
 
 
-def fused_forward(x, kernel, padding, bias, residual=None, relu_input: bool = False, relu_output: bool = False):
+def fused_forward(x, kernel, padding, bias, residual=None, relu_input: bool = False, relu_output: bool = False,
+                  options: KernelOptions = KernelOptions()):
   """act(conv(x') + bias (+ residual)) in one pass: `forward`'s Winograd conv
   of x' = max(x, 0) if `relu_input` else x, the bias `[C_out]` and the
   residual (y's shape) added and a ReLU applied (if `relu_output`) as each
   value is stored. Where `fused_supported`."""
   library.require()
-  if not fused_supported(x, kernel, padding):
+  if not fused_supported(x, kernel, padding, options):
     raise ValueError(f"conv: no fused Winograd form for x {x.shape}, kernel {kernel.shape}, padding {padding}")
   (top, bottom), (left, right) = ((int(a), int(b)) for a, b in padding)
   out = (x.shape[-3] + top + bottom - 2, x.shape[-2] + left + right - kernel.shape[1] + 1)
-  u = winograd_kernel(kernel, winograd_tile(x, kernel, padding))
+  u = winograd_kernel(kernel, winograd_tile(x, kernel, padding, options))
   call = _vmappable_fused(out, kernel.shape[-1], top, left, bool(relu_input), bool(relu_output), residual is not None)
   return call(x, u, bias) if residual is None else call(x, u, bias, residual)
 
 
-def upsample_output_supported(x, kernel, bias, out_kernel=None) -> bool:
-  """Whether `upsample_output` runs: float32, a `[3, kw, C, D]` kernel with
-  C a multiple of 8 and at most `WINOGRAD_MAX_CHANNELS`, D 8, 16, 32, 64 or
-  128 and kw D a multiple of 16, on a CPU backend with the library built."""
+def upsample_output_supported(x, kernel, bias, out_kernel=None, options: KernelOptions = KernelOptions()) -> bool:
+  """Whether `upsample_output` runs: `options.fused_output_stage`, float32, a
+  `[3, kw, C, D]` kernel with C a multiple of 8 and at most
+  `options.winograd_max_channels`, D 8, 16, 32, 64 or 128 and kw D a
+  multiple of 16, on a CPU backend with the library built."""
   _, kw, c, d = kernel.shape
   weights = (kernel, bias) if out_kernel is None else (kernel, bias, out_kernel)
-  return (ENABLED and UPSAMPLE_OUTPUT and kernel.shape[0] == 3 and c % 8 == 0 and c <= WINOGRAD_MAX_CHANNELS
+  return (options.fused_output_stage and kernel.shape[0] == 3 and c % 8 == 0 and c <= options.winograd_max_channels
           and (kw * d) % 16 == 0 and d in (8, 16, 32, 64, 128) and all(a.dtype == jnp.float32 for a in weights)
           and _runs(x, (3, 1, c, kw * d), ((0, 0), (0, 0))))
 
@@ -176,7 +176,7 @@ def upsample_output(x, rows, kernel, taps, bias, outputs, relu: bool):
   conv's R + 2 input rows (its halo rows included, zero weights for its
   zero padding); None: x holds them (h = R + 2). The 3x3 kernel `[3, kw, C,
   D]`, its column padding and the bilinear column upsample are given by
-  `taps` (indices, weights `[W, T]` from msjax/models/output_layers.py's
+  `taps` (indices, weights `[W, T]` from msjax/kernels/model/output_layers.py's
   `conv_column_taps`: into the conv of the w columns with its kw column taps
   stacked as channels); act is a ReLU if `relu`. `outputs` (out_kernel `[D,
   n]`, out_bias `[n]`): the 1x1 conv after the last stage; None for a stage

@@ -68,6 +68,7 @@ def build_model(model_config, impl: str | None = None, devices=None):
       matmul_dtype=MATMUL_DTYPES[matmul_dtype],
       attention=attention,
       impl=resolve_impl(config, impl, devices),
+      cpu_kernels=implementations.cpu_kernel_options(config.get("cpu_kernels")),
   )
   if name == "metric_solver":
     anchors = tuple(float(a) for a in config["anchors"])

@@ -14,6 +14,8 @@ that package, "reference" and "auto" still work.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 
 from msjax.models import dpt, vit
@@ -25,6 +27,19 @@ def _cpu_modules():
   from msjax.kernels.model import dpt as cpu_dpt  # pylint: disable=import-outside-toplevel
   from msjax.kernels.model import vit as cpu_vit  # pylint: disable=import-outside-toplevel
   return cpu_vit.DINOv2, cpu_dpt.DPTHead
+
+
+def cpu_kernel_options(overrides=None) -> tuple:
+  """A config's `cpu_kernels` (None or a mapping of msjax/kernels/options.py's
+  KernelOptions fields to values) as sorted (name, value) items, hashable for
+  a module field; checked against KernelOptions where msjax.kernels imports."""
+  items = tuple(sorted(dict(overrides.items() if hasattr(overrides, "items") else overrides or ()).items()))
+  try:
+    from msjax.kernels.options import KernelOptions  # pylint: disable=import-outside-toplevel
+  except ImportError:
+    return items  # only impl 'cpu' reads them, and it cannot run here
+  KernelOptions.from_overrides(items)
+  return items
 
 
 def cpu_available() -> bool:
@@ -47,14 +62,18 @@ def resolve(impl: str, devices=None) -> str:
   return "cpu" if on_cpu and cpu_available() else "reference"
 
 
-def modules(impl: str):
-  """(encoder class, head class) of a resolved `impl`."""
+def modules(impl: str, cpu_kernels: tuple = ()):
+  """(encoder class, head class) of a resolved `impl`; for "cpu", with the
+  KernelOptions that the `cpu_kernels` items (`cpu_kernel_options`) override."""
   if impl == "reference":
     return vit.DINOv2, dpt.DPTHead
   if impl == "cpu":
     try:
-      return _cpu_modules()
+      encoder, head = _cpu_modules()
+      from msjax.kernels.options import KernelOptions  # pylint: disable=import-outside-toplevel
     except ImportError as error:
       raise ValueError(f"model config impl 'cpu': msjax's CPU kernels cannot be imported ({error}); "
                        f"use impl='reference'") from None
+    options = KernelOptions.from_overrides(cpu_kernels)
+    return functools.partial(encoder, options=options), functools.partial(head, options=options)
   raise ValueError(f"model impl {impl!r}: expected 'reference' or 'cpu' (resolve 'auto' first)")

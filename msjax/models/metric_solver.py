@@ -40,9 +40,10 @@ class MetricSolver(nn.Module):
   matmul_dtype: Any = None  # the encoder's Dense layers: round to it, accumulate in float32
   attention: str = "xla"
   impl: str = "reference"  # msjax/models/impl.py
+  cpu_kernels: tuple = ()  # (name, value) items: the CPU form's KernelOptions overrides
 
   def setup(self):
-    encoder, dpt_head = implementations.modules(self.impl)
+    encoder, dpt_head = implementations.modules(self.impl, self.cpu_kernels)
     self.pretrained = encoder(**self.encoder, interpolate_offset=self.interpolate_offset,
                               dtype=self.dtype, remat_policy=self.remat_policy,
                               attention=self.attention, matmul_dtype=self.matmul_dtype)

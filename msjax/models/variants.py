@@ -18,6 +18,9 @@ A model config is a dict / ConfigDict:
   attention          'xla' | 'cudnn' (NVIDIA GPUs): jax.nn.dot_product_attention's
                      implementation
   impl               'auto' | 'reference' | 'cpu' (msjax/models/impl.py)
+  cpu_kernels        None, or a dict overriding fields of the CPU form's options
+                     (msjax/kernels/options.py's KernelOptions: which kernels run,
+                     band and chunk sizes), e.g. {'winograd': False}
 metric_solver: anchors (metres), anchor_dim (None: encoder width), k, eps.
 one_head: relative (ReLU output) or max_depth (sigmoid * max_depth).
 """
@@ -58,7 +61,7 @@ def model_config(name: str = "metric_solver", encoder="vits", **overrides):
     raise ValueError(f"encoder {encoder!r}: expected one of {tuple(ENCODERS)} or a dict")
   config = dict(name=name, encoder=encoder, interpolate_offset=0.1,
                 dtype="float32", matmul_dtype="float32", remat_policy="none", attention="xla",
-                impl="auto")
+                impl="auto", cpu_kernels=None)
   config.update(HEADS[encoder] if isinstance(encoder, str) else TINY_HEAD)
   if name == "metric_solver":
     config.update(anchors=ANCHORS, anchor_dim=None, k=0.025, eps=1e-6)

@@ -36,7 +36,6 @@ attention); the forms here run elsewhere.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 
 import jax
@@ -45,6 +44,7 @@ from jax import lax
 
 from msjax.kernels import attention as cpu_attention
 from msjax.kernels.model import recompute
+from msjax.kernels.options import KernelOptions
 
 
 def _scaled(q):
@@ -84,9 +84,6 @@ def _forward_per_head(q, k, v):
   return out.reshape(b, h, n, -1), log_sum_exp.reshape(b, h, n, 1)
 
 
-_PER_HEAD_ON_CPU = [True]
-
-
 def _forward(q, k, v, per_head_on_cpu: bool):
   # Per head on CPU only: on GPUs and TPUs a loop over heads would serialize
   # small kernels.
@@ -94,36 +91,19 @@ def _forward(q, k, v, per_head_on_cpu: bool):
   return lax.platform_dependent(q, k, v, cpu=cpu, default=_forward_dense)
 
 
-@contextlib.contextmanager
-def batched_heads():
-  """Within it, functions traced afresh (jax caches traces per function
-  object) run the attention batched over heads on CPU too, forward and
-  backward: what GPUs and TPUs run, and what XLA's cost analysis counts in
-  full (it counts a loop's body once; the arithmetic is the same)."""
-  _PER_HEAD_ON_CPU[0] = False
-  try:
-    yield
-  finally:
-    _PER_HEAD_ON_CPU[0] = True
-
-
-def softmax_attention(q, k, v):
-  """`softmax(q k^T / sqrt(head_dim)) v` for q, k, v `[B, heads, N, head_dim]`."""
-  return _attention(q, k, v, _PER_HEAD_ON_CPU[0])
-
-
-def token_attention(qkv, heads: int):
+def token_attention(qkv, heads: int, options: KernelOptions = KernelOptions()):
   """A ViT block's attention in its own token-major layout: qkv
   `[B, N, 3 * width]`, the last axis laid out (3, heads, head_dim) as torch's
-  fused qkv projection, -> `[B, N, width]`.
+  fused qkv projection, -> `[B, N, width]`: `softmax(q k^T / sqrt(head_dim)) v`
+  per head, the heads merged.
 
-  The same values as `softmax_attention`; its gradient keeps qkv (the
-  projection's output) and the output in this layout (the proj layer's
-  input). With q, k, v split out before the attention, XLA kept the
-  projection and the forward's q and k until the backward: 0.10 GB more
-  planned in the ViT-S train step at 518x518, batch 2.
+  Its gradient keeps qkv (the projection's output) and the output in this
+  layout (the proj layer's input): with q, k, v split out before the
+  attention, XLA kept the projection and the forward's q and k until the
+  backward as well. `options` (msjax/kernels/options.py): msjax's kernels or
+  XLA's forms, and XLA's per head or batched over heads.
   """
-  return _token_attention(qkv, heads, _PER_HEAD_ON_CPU[0])
+  return _token_attention(qkv, heads, options)
 
 
 def _split_heads(qkv, heads):  # [B, N, 3 * width] -> 3 x [B, heads, N, head_dim]
@@ -139,20 +119,6 @@ def _merge_heads(x):  # [..., B, heads, N, head_dim] -> [..., B, N, heads * head
 def _unmerge_heads(x, heads):  # the inverse of _merge_heads for one [B, N, width]
   b, n, width = x.shape
   return x.reshape(b, n, heads, width // heads).transpose(0, 2, 1, 3)
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
-def _attention(q, k, v, per_head_on_cpu):
-  return _forward(q, k, v, per_head_on_cpu)[0]
-
-
-def _attention_fwd(q, k, v, per_head_on_cpu):
-  out, log_sum_exp = _forward(q, k, v, per_head_on_cpu)
-  return out, (q, k, v, out, log_sum_exp)
-
-
-def _attention_bwd(per_head_on_cpu, residuals, d_out):
-  return _gradients(*residuals, d_out, per_head_on_cpu)
 
 
 def _gradients(q, k, v, out, log_sum_exp, d_out, per_head_on_cpu: bool = True):
@@ -204,33 +170,31 @@ def _gradients_dense(q, k, v, log_sum_exp, row, d_out):
   return d_q, d_k, d_v
 
 
-_attention.defvjp(_attention_fwd, _attention_bwd)
-
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2))
-def _token_attention(qkv, heads, per_head_on_cpu):
-  return _token_attention_fwd(qkv, heads, per_head_on_cpu)[0]
+def _token_attention(qkv, heads, options):
+  return _token_attention_fwd(qkv, heads, options)[0]
 
 
-def _token_attention_fwd(qkv, heads, per_head_on_cpu):
-  out, log_sum_exp = _token_forward(qkv, heads, per_head_on_cpu)
+def _token_attention_fwd(qkv, heads, options):
+  out, log_sum_exp = _token_forward(qkv, heads, options)
   return out, (qkv, out, log_sum_exp)
 
 
-def _token_forward(qkv, heads, per_head_on_cpu):
+def _token_forward(qkv, heads, options: KernelOptions):
   """(out `[B, N, width]`, log-sum-exp `[B, heads, N, 1]`): on CPU msjax's
   kernel where it runs (msjax/kernels/attention_cpu.cc: one ViT-S layer's
   forward at 518x518 1.5x faster than XLA's per-head form), else XLA's."""
   def xla(qkv):
-    out, log_sum_exp = _forward(*_split_heads(qkv, heads), per_head_on_cpu)
+    out, log_sum_exp = _forward(*_split_heads(qkv, heads), options.per_head_attention)
     return _merge_heads(out), log_sum_exp
-  if per_head_on_cpu and cpu_attention.supported(qkv, heads):
+  if options.attention_forward and cpu_attention.supported(qkv, heads):
     return lax.platform_dependent(qkv, cpu=lambda qkv: cpu_attention.token_attention_forward(qkv, heads),
                                   default=xla)
   return xla(qkv)
 
 
-def _token_attention_bwd(heads, per_head_on_cpu, residuals, d_out):
+def _token_attention_bwd(heads, options, residuals, d_out):
   """qkv's gradient: on CPU msjax's kernel where it runs
   (msjax/kernels/attention_backward_cpu.cc: one ViT-S layer's backward at
   518x518, batch 2, 0.83x the time of XLA's per-head form), else XLA's."""
@@ -238,13 +202,12 @@ def _token_attention_bwd(heads, per_head_on_cpu, residuals, d_out):
     # `_gradients` ties q, k and v to d_out, so the split is not the forward's:
     # else XLA merged the two and kept the forward's q and k besides qkv.
     grads = _gradients(*_split_heads(qkv, heads), _unmerge_heads(out, heads), log_sum_exp,
-                       _unmerge_heads(d_out, heads), per_head_on_cpu)
+                       _unmerge_heads(d_out, heads), options.per_head_attention)
     b, n, three_width = qkv.shape
     d_qkv = _merge_heads(jnp.stack(grads))  # [3, B, N, width]
     return jnp.moveaxis(d_qkv, 0, 2).reshape(b, n, three_width)
   qkv = residuals[0]
-  if (per_head_on_cpu and cpu_attention.BACKWARD and cpu_attention.supported(qkv, heads)
-      and d_out.dtype == jnp.float32):
+  if options.attention_backward and cpu_attention.supported(qkv, heads) and d_out.dtype == jnp.float32:
     kernel = lambda *args: cpu_attention.token_attention_backward(*args, heads)
     return (lax.platform_dependent(*residuals, d_out, cpu=kernel, default=xla),)
   return (xla(*residuals, d_out),)

@@ -28,7 +28,8 @@ where the channels fit their register tile:
   msjax/kernels/conv.py's `winograd_tile`) XLA's convolution, where the
   output has a multiple of 16 channels.
 All of the DPT heads' 3x3 convs qualify. Elsewhere on CPU (`lax.platform_dependent`)
-this form runs for maps of at least `MIN_CHUNKS` chunks per image; smaller
+this form runs for maps of at least `options.min_chunks` chunks per image
+(msjax/kernels/options.py); smaller
 maps and GPUs and TPUs keep XLA's ops.
 
 `Conv` is a drop-in for `flax.linen.Conv` with stride 1: the same parameter
@@ -50,9 +51,8 @@ from jax import lax
 
 from msjax.kernels import conv as cpu_conv
 from msjax.kernels.model import recompute
+from msjax.kernels.options import KernelOptions
 
-CHUNK_BYTES = 1024 * 1024  # one chunk of the stacked x per kernel-gradient step: in L2 with its dy
-MIN_CHUNKS = 4  # smaller maps (per image) keep XLA's kernel gradient
 Padding = tuple[tuple[int, int], tuple[int, int]]
 _NHWC = ("NHWC", "HWIO", "NHWC")
 
@@ -61,19 +61,20 @@ def _xla_conv(x, kernel, padding: Padding):
   return lax.conv_general_dilated(x, kernel, (1, 1), padding, dimension_numbers=_NHWC)
 
 
-def _conv(x, kernel, padding: Padding):
+def _conv(x, kernel, padding: Padding, options: KernelOptions):
   """The forward and the input gradient: msjax's kernels on CPU where they run
   (msjax/kernels/conv.py's `forward`), XLA's conv elsewhere."""
-  if cpu_conv.forward_supported(x, kernel, padding):
-    return lax.platform_dependent(x, kernel, cpu=lambda x, k: cpu_conv.forward(x, k, padding),
+  if cpu_conv.forward_supported(x, kernel, padding, options):
+    return lax.platform_dependent(x, kernel, cpu=lambda x, k: cpu_conv.forward(x, k, padding, options=options),
                                   default=lambda x, k: _xla_conv(x, k, padding))
   return _xla_conv(x, kernel, padding)
 
 
-def kernel_gradient(x, dy, kernel_shape: Sequence[int], padding: Padding, chunk: int | None = None):
+def kernel_gradient(x, dy, kernel_shape: Sequence[int], padding: Padding, chunk: int | None = None,
+                    chunk_bytes: int = KernelOptions().chunk_bytes):
   """dK `[kh, kw, C_in, C_out]` (float32) of a stride-1 conv, from x
   `[B, H, W, C_in]` and the output gradient dy `[B, Ho, Wo, C_out]`, `chunk`
-  flattened rows of each image at a time (default: ~1 MB of the stacked x).
+  flattened rows of each image at a time (default: ~`chunk_bytes` of the stacked x).
 
   With x padded and flattened channels-last, and dy on the same padded grid,
   a tap (i, j) pairs x's row r + i W_pad + j with dy's row r. Shifting dy by
@@ -93,7 +94,7 @@ def kernel_gradient(x, dy, kernel_shape: Sequence[int], padding: Padding, chunk:
   # rows are all that can be nonzero; shifted by up to kw - 1, they span `m`.
   n = rows - (kh - 1) * wp - (kw - 1)
   m = n + kw - 1
-  chunk = min(chunk or _chunk_rows(kh * c), m)  # a map smaller than a chunk is one chunk
+  chunk = min(chunk or _chunk_rows(kh * c, chunk_bytes), m)  # a map smaller than a chunk is one chunk
   steps = -(-m // chunk)
   dy_flat = jnp.pad(dy, ((0, 0), (0, hp - ho), (0, wp - wo), (0, 0))).reshape(b, rows, d)
   # Row k of dy_shifted is dy's row k - (kw - 1), zero before the first.
@@ -112,61 +113,63 @@ def kernel_gradient(x, dy, kernel_shape: Sequence[int], padding: Padding, chunk:
   return total.sum(0).reshape(kh, c, kw, d).transpose(0, 2, 1, 3)
 
 
-def _chunk_rows(stacked_channels: int) -> int:
-  """Rows per chunk: ~1 MB of the stacked x (a power of two, 512-8192 rows)."""
-  return int(np.clip(2 ** round(np.log2(CHUNK_BYTES / (4 * stacked_channels))), 512, 8192))
+def _chunk_rows(stacked_channels: int, chunk_bytes: int) -> int:
+  """Rows per chunk: ~`chunk_bytes` of the stacked x (a power of two, 512-8192 rows)."""
+  return int(np.clip(2 ** round(np.log2(chunk_bytes / (4 * stacked_channels))), 512, 8192))
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def conv2d(x, kernel, padding: Padding, in_loop: bool = False):
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def conv2d(x, kernel, padding: Padding, in_loop: bool = False, options: KernelOptions = KernelOptions()):
   """Stride-1 conv: x `[B, H, W, C_in]`, kernel `[kh, kw, C_in, C_out]`, explicit
-  padding ((top, bottom), (left, right)) -> `[B, Ho, Wo, C_out]`.
+  padding ((top, bottom), (left, right)) -> `[B, Ho, Wo, C_out]`; `options`:
+  which kernels run (msjax/kernels/options.py).
 
-  `in_loop`: the conv runs inside a loop body (msjax/models/output_layers.py).
+  `in_loop`: the conv runs inside a loop body (msjax/kernels/model/output_layers.py).
   There XLA:CPU ran its own kernel gradient 40-100x slower than at the top
   level (bench numbers in docs/BENCHMARKS.md), so the chunked one is used
   for maps of any size, the map (a band) as one chunk."""
-  return _conv(x, kernel, padding)
+  return _conv(x, kernel, padding, options)
 
 
-def _conv2d_fwd(x, kernel, padding, in_loop):
-  return _conv(x, kernel, padding), (x, kernel)
+def _conv2d_fwd(x, kernel, padding, in_loop, options):
+  return _conv(x, kernel, padding, options), (x, kernel)
 
 
-def input_gradient(dy, kernel, padding: Padding):
+def input_gradient(dy, kernel, padding: Padding, options: KernelOptions = KernelOptions()):
   """dx of a stride-1 conv: dy `[B, Ho, Wo, C_out]` convolved with the flipped,
   transposed kernel. Written out, not taken from autodiff: inside a loop body
-  (msjax/models/output_layers.py) XLA:CPU ran autodiff's form, a reversed
+  (msjax/kernels/model/output_layers.py) XLA:CPU ran autodiff's form, a reversed
   kernel with swapped feature dimensions, ~40x slower than this."""
   kh, kw = kernel.shape[:2]
   flipped = jnp.flip(kernel, (0, 1)).swapaxes(2, 3)  # [kh, kw, C_out, C_in]
   (top, bottom), (left, right) = padding
-  return _conv(dy, flipped, ((kh - 1 - top, kh - 1 - bottom), (kw - 1 - left, kw - 1 - right)))
+  return _conv(dy, flipped, ((kh - 1 - top, kh - 1 - bottom), (kw - 1 - left, kw - 1 - right)), options)
 
 
-def _conv2d_bwd(padding, in_loop, residuals, dy):
+def _conv2d_bwd(padding, in_loop, options, residuals, dy):
   x, kernel = residuals
-  dx = input_gradient(dy, kernel, padding)
+  dx = input_gradient(dy, kernel, padding, options)
   xla_gradient = lambda x, dy: jax.vjp(lambda k: _xla_conv(x, k, padding), kernel)[1](dy)[0]
-  if cpu_conv.supported(x, dy, kernel.shape, padding):
+  if cpu_conv.supported(x, dy, kernel.shape, padding, options):
     # msjax's kernel (msjax/kernels/conv_kernel_gradient_cpu.cc) at every
     # map size: 0.3-0.5x the time of the XLA form below at the DPT heads'
     # shapes, batch 2. It reads x as it is, so nothing waits for dy.
     kernel_gradient_cpu = lambda x, dy: cpu_conv.kernel_gradient(x, dy, kernel.shape, padding).astype(kernel.dtype)
     return dx, lax.platform_dependent(x, dy, cpu=kernel_gradient_cpu, default=xla_gradient)
-  if not in_loop and x.shape[1] * x.shape[2] < MIN_CHUNKS * _chunk_rows(kernel.shape[0] * x.shape[-1]):
+  if not in_loop and x.shape[1] * x.shape[2] < options.min_chunks * _chunk_rows(kernel.shape[0] * x.shape[-1],
+                                                                               options.chunk_bytes):
     return dx, xla_gradient(x, dy)  # a small map: XLA's is as fast (bench/conv_grad.py)
-  # In a loop body the map is a band (output_layers.BAND_BYTES): as one chunk,
+  # In a loop body the map is a band (options.band_bytes): as one chunk,
   # the train step's bands took 0.23 s of kernel gradients against 0.45 s in
   # ~1 MB chunks (an inner loop of small copies).
   whole_map = (x.shape[1] + sum(padding[0])) * (x.shape[2] + sum(padding[1]))
   # Only XLA:CPU's kernel gradient is slow; GPUs and TPUs keep their own.
   # x tied to dy: else XLA pads and flattens x during the forward and keeps
-  # that copy beside x until the backward (msjax/models/recompute.py).
+  # that copy beside x until the backward (msjax/kernels/model/recompute.py).
   dk = lax.platform_dependent(
       x, dy,
       cpu=lambda x, dy: kernel_gradient(recompute.after(x, dy), dy, kernel.shape, padding,
-                                        whole_map if in_loop else None).astype(kernel.dtype),
+                                        whole_map if in_loop else None, options.chunk_bytes).astype(kernel.dtype),
       default=xla_gradient)
   return dx, dk
 
@@ -174,12 +177,12 @@ def _conv2d_bwd(padding, in_loop, residuals, dy):
 conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
 
 
-def convolve(x, kernel, padding: Padding):
+def convolve(x, kernel, padding: Padding, options: KernelOptions = KernelOptions()):
   """What `Conv` computes: `conv2d`, or for an unpadded 1x1 kernel a matmul
-  over channels (2-5x faster on XLA:CPU, forward and gradients)."""
+  over channels (faster on XLA:CPU, forward and gradients)."""
   if kernel.shape[:2] == (1, 1) and padding == ((0, 0), (0, 0)):
     return jnp.einsum("bhwc,cd->bhwd", x, kernel[0, 0])
-  return conv2d(x, kernel, padding)
+  return conv2d(x, kernel, padding, False, options)
 
 
 def _parameters(module: nn.Module, kernel_size, in_channels: int, features: int, use_bias: bool):
@@ -197,19 +200,20 @@ class Conv(nn.Module):
   padding: Padding = ((0, 0), (0, 0))
   use_bias: bool = True
   dtype: Any = jnp.float32
+  options: KernelOptions = KernelOptions()
 
   @nn.compact
   def __call__(self, x):  # [B, H, W, C_in] -> [B, Ho, Wo, features]
     kernel, bias = _parameters(self, self.kernel_size, x.shape[-1], self.features, self.use_bias)
     x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
     padding = tuple(tuple(int(p) for p in side) for side in self.padding)
-    y = convolve(x, kernel, padding)
+    y = convolve(x, kernel, padding, self.options)
     return y if bias is None else y + bias
 
 
 class ConvWeights(nn.Module):
   """A `Conv`'s parameters without the convolution, for a caller that
-  convolves them itself (msjax/models/output_layers.py): the same names,
+  convolves them itself (msjax/kernels/model/output_layers.py): the same names,
   shapes and initializers. `__call__(in_channels)` -> (kernel, bias)."""
   features: int
   kernel_size: tuple[int, int]

@@ -17,37 +17,38 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from msjax.kernels.model import anchor_term, conv, output_layers, residual_unit
+from msjax.kernels.options import KernelOptions
 from msjax.models import layers
 from msjax.models.conditioning import condition_on_anchor
 from msjax.models.dpt import HIDDEN_FEATURES, PAD1
 from msjax.models.vit import PATCH
 
 
-def conv3x3(features, name, dtype, use_bias=True, strides=1):
+def conv3x3(features, name, dtype, options: KernelOptions, use_bias=True, strides=1):
   if strides == 1:  # conv.Conv: a kernel gradient XLA:CPU runs several times faster
-    return conv.Conv(features, (3, 3), padding=PAD1, use_bias=use_bias, dtype=dtype, name=name)
+    return conv.Conv(features, (3, 3), padding=PAD1, use_bias=use_bias, dtype=dtype, options=options, name=name)
   return nn.Conv(features, (3, 3), strides=(strides, strides), padding=PAD1,
                  use_bias=use_bias, dtype=dtype, name=name)
 
 
 def conv1x1(features, name, dtype):
-  return conv.Conv(features, (1, 1), dtype=dtype, name=name)
+  return conv.Conv(features, (1, 1), dtype=dtype, name=name)  # a matmul: no kernel to choose
 
 
 # How each layer{n}_rn map repeats where the tokens are all the same
-# (msjax/models/anchor_term.py): with the resize factor (4, 2, 1) as the
+# (msjax/kernels/model/anchor_term.py): with the resize factor (4, 2, 1) as the
 # period, except in the row at each end that reads layer_rn's padding; the
 # 2x-down map has 2 such rows, from its own padding and then layer_rn's.
 REPETITIONS = (anchor_term.Repetition(period=4, border=1), anchor_term.Repetition(period=2, border=1),
                anchor_term.Repetition(period=1, border=1), anchor_term.Repetition(period=1, border=2))
 
 
-def resize_layer(i: int, channels: int, dtype):
+def resize_layer(i: int, channels: int, dtype, options: KernelOptions):
   """DAv2's `resize_layers[i]`: 4x and 2x up (transposed convs), identity, 2x down."""
   if i == 2:
     return lambda x: x
   if i == 3:
-    return conv3x3(channels, "resize_layers_3", dtype, strides=2)
+    return conv3x3(channels, "resize_layers_3", dtype, options, strides=2)
   # nn.ConvTranspose(transpose_kernel=True): torch's ConvTranspose2d
   # orientation, and its kernel maps onto Flax's with the same permutation as
   # a Conv's; computed as a matmul (conv.BlockTransposedConv).
@@ -56,34 +57,36 @@ def resize_layer(i: int, channels: int, dtype):
 
 class ResidualConvUnit(nn.Module):
   dtype: Any = jnp.float32
+  options: KernelOptions = KernelOptions()
 
   @nn.compact
   def __call__(self, x):
     c = x.shape[-1]
     if self.dtype == jnp.float32 and x.dtype == jnp.float32:  # conv.Conv's parameters, one fused unit
       weights = [conv.ConvWeights(c, (3, 3), name=name)(c) for name in ("conv1", "conv2")]
-      return residual_unit.residual_unit(x, *weights[0], *weights[1])
-    out = conv3x3(c, "conv1", self.dtype)(nn.relu(x))
-    out = conv3x3(c, "conv2", self.dtype)(nn.relu(out))
+      return residual_unit.residual_unit(x, *weights[0], *weights[1], self.options)
+    out = conv3x3(c, "conv1", self.dtype, self.options)(nn.relu(x))
+    out = conv3x3(c, "conv2", self.dtype, self.options)(nn.relu(out))
     return out + x
 
 
 class FeatureFusionBlock(nn.Module):
   """Adds the (refined) skip feature, refines, upsamples (align_corners=True)
   to `size` (default 2x) and applies `out_conv`; with `upsample=False` it
-  stops before the upsample (the last block: msjax/models/output_layers.py)."""
+  stops before the upsample (the last block: msjax/kernels/model/output_layers.py)."""
   dtype: Any = jnp.float32
+  options: KernelOptions = KernelOptions()
 
   @nn.compact
   def __call__(self, x, skip=None, size=None, upsample=True):  # [B, h, w, C]
-    skip_unit = ResidualConvUnit(self.dtype, name="resConfUnit1")
+    skip_unit = ResidualConvUnit(self.dtype, self.options, name="resConfUnit1")
     if skip is not None:
       x = x + skip_unit(skip)
     elif self.is_initializing():
       # The deepest block has no skip, but DAv2 checkpoints carry its unit:
       # create it so the parameter tree maps one-to-one onto theirs.
       skip_unit(x)
-    x = ResidualConvUnit(self.dtype, name="resConfUnit2")(x)
+    x = ResidualConvUnit(self.dtype, self.options, name="resConfUnit2")(x)
     # DAv2 upsamples, then applies the 1x1 out_conv. The two commute (a 1x1
     # conv is linear per pixel; bilinear weights sum to 1): before the
     # upsample it costs a quarter, and its kernel gradient keeps the small map.
@@ -106,15 +109,16 @@ class Scratch(nn.Module):
   features: int
   dtype: Any = jnp.float32
   hidden_features: int = HIDDEN_FEATURES
+  options: KernelOptions = KernelOptions()
 
   def setup(self):
     # Two methods (DPTHead adds the anchor's term between them), so submodules
     # are named by their attributes, as in the DAv2 checkpoints.
     f, dtype = self.features, self.dtype
     self.layer1_rn, self.layer2_rn, self.layer3_rn, self.layer4_rn = (
-        conv3x3(f, None, dtype, use_bias=False) for _ in range(4))
+        conv3x3(f, None, dtype, self.options, use_bias=False) for _ in range(4))
     self.refinenet1, self.refinenet2, self.refinenet3, self.refinenet4 = (
-        FeatureFusionBlock(dtype) for _ in range(4))
+        FeatureFusionBlock(dtype, self.options) for _ in range(4))
     self.output_conv1 = conv.ConvWeights(f // 2, (3, 3))
     self.output_conv2_0 = conv.ConvWeights(self.hidden_features, (3, 3))
     self.output_conv2_2 = conv.ConvWeights(1, (1, 1))
@@ -131,7 +135,7 @@ class Scratch(nn.Module):
     path = self.refinenet2(path, l2, size=l1.shape[1:3])
     path = self.refinenet1(path, l1, upsample=False)
     # refinenet1's 2x upsample, output_conv1 (3x3), the upsample to out_size
-    # and output_conv2 (3x3, ReLU, 1x1): a band of rows at a time (msjax/models/output_layers.py).
+    # and output_conv2 (3x3, ReLU, 1x1): a band of rows at a time (output_layers.py).
     stages = (output_layers.Stage((2 * path.shape[1], 2 * path.shape[2]), relu=False),
               output_layers.Stage(out_size, relu=True))
     convs = [self.output_conv1(f), self.output_conv2_0(f // 2)]
@@ -140,7 +144,7 @@ class Scratch(nn.Module):
     out_bias = jnp.concatenate([bias for _, bias in heads])
     path, *weights = nn.dtypes.promote_dtype(path, *convs[0], *convs[1], out_kernel, out_bias,
                                              dtype=self.dtype)
-    return output_layers.output_layers(path, stages, [weights[0:2], weights[2:4]], weights[4:])
+    return output_layers.output_layers(path, stages, [weights[0:2], weights[2:4]], weights[4:], self.options)
 
 
 class DPTHead(nn.Module):
@@ -152,25 +156,27 @@ class DPTHead(nn.Module):
   mask=[B, 14h, 14w] logit if `with_mask`), `[A, B, 14h, 14w]` for A anchors.
   For A anchors the anchor's term is added to the maps after the layers
   before the first ReLU instead of to the tokens, the same values up to
-  rounding (msjax/models/anchor_term.py): the image's part is computed once,
+  rounding (anchor_term.py): the image's part is computed once,
   and the rest runs on the A B maps as one batch.
   Activations are left to the model: DAv2 relative uses ReLU, metric sigmoid.
+  `options`: which of msjax's CPU kernels run (msjax/kernels/options.py).
   """
   features: int
   out_channels: Sequence[int]
   with_mask: bool = False
   dtype: Any = jnp.float32
   hidden_features: int = HIDDEN_FEATURES  # DAv2's 32; fewer make a small model's full-resolution tail cheaper
+  options: KernelOptions = KernelOptions()
 
   @nn.compact
   def __call__(self, feats, anchor_embedding=None):
     _, h, w, d = feats[0].shape
     c = self.out_channels
     projects = [conv1x1(c[i], f"projects_{i}", self.dtype) for i in range(4)]
-    resizes = [resize_layer(i, c[i], self.dtype) for i in range(4)]
-    scratch = Scratch(self.features, self.dtype, self.hidden_features, name="scratch")
+    resizes = [resize_layer(i, c[i], self.dtype, self.options) for i in range(4)]
+    scratch = Scratch(self.features, self.dtype, self.hidden_features, self.options, name="scratch")
 
-    def prefix(tokens):  # DAv2's layers before the first ReLU (msjax/models/anchor_term.py)
+    def prefix(tokens):  # DAv2's layers before the first ReLU (anchor_term.py)
       return scratch.layers_rn([r(p(x)) for p, r, x in zip(projects, resizes, tokens)])
 
     if anchor_embedding is None:

@@ -7,7 +7,7 @@ ViT-S train step at 518x518, batch 2 (the live ranges behind
 `bench/step_memory.py`). Here the backward recomputes `Phi(x)` and `phi(x)`
 from x, elementwise and fused into the product with the incoming gradient,
 and only x is saved. In the ViT's MLP, fc2 recomputes the GELU's output
-too (msjax/models/scaled_dense.py).
+too (msjax/kernels/model/scaled_dense.py).
 """
 
 from __future__ import annotations

@@ -102,7 +102,7 @@ class LayerNormWeights(nn.Module):
 def layer_norm_dense(x, scale, bias, kernel, dense_bias, epsilon: float, dtype, dot_general=lax.dot_general):
   """`layer_norm(x, scale, bias) @ kernel + dense_bias`: x `[..., width]`,
   kernel `[width, n]` and dense_bias `[n]` in `dtype` -> `[..., n]`, the
-  product by `dot_general` (msjax/models/matmul.py's for rounded matmuls).
+  product by `dot_general` (msjax/kernels/model/matmul.py's for rounded matmuls).
   The gradient keeps what layer_norm's keeps, not the normalized tokens,
   which the kernel's gradient reads: it recomputes them."""
   return matmul.dense_product(dot_general, layer_norm(x, scale, bias, epsilon, dtype), kernel) + dense_bias

@@ -15,7 +15,7 @@ from. Under a gradient only the input and the weights are saved: the
 backward recomputes each band and differentiates it before it goes on to
 the next, so at most one band's tensors are live, and inference holds no
 more either. The recomputation sits in a loop body, where XLA's scheduler
-cannot move it into the forward (msjax/models/recompute.py).
+cannot move it into the forward (msjax/kernels/model/recompute.py).
 
 A band's row interpolation is its rows of the `[H, h]` interpolation
 matrix, whose zero rows above and below the image are the next conv's zero
@@ -49,7 +49,6 @@ two stages at 518x518, batch 2.
 
 from __future__ import annotations
 
-import contextlib
 from typing import NamedTuple, Sequence
 
 import flax.linen as nn
@@ -61,34 +60,7 @@ from jax import lax
 from msjax.kernels import conv as cpu_conv
 from msjax.models import layers
 from msjax.kernels.model import conv
-
-# One band of the full-resolution map, per image: ~58 rows at 518 (C = 32).
-# 2-16 MiB took the same time on the Xeon (docs/BENCHMARKS.md); on the EPYC,
-# with XLA's own convs (msjax.xla_options), the train step took 1.04x with
-# 1 MiB and 1.00x with 16 MiB (bench/ab_setting.py, 8 pairs each).
-BAND_BYTES = 4 * 1024 * 1024
-
-# The forward's conv before the column upsample (above), where a stage
-# upsamples its columns; False: upsample, then the 3x3 conv (for A/Bs,
-# bench/ab_setting.py; read when a function is traced).
-CONV_BEFORE_COLUMN_UPSAMPLE = True
-# The forward's row interpolation by its 2 taps a row (`row_taps`); False: the matmul.
-ROW_TAPS = True
-
-
-_UNROLLED = [False]
-
-
-@contextlib.contextmanager
-def unrolled():
-  """Within it, functions traced afresh (jax caches traces per function
-  object) run the forward's bands as an unrolled loop, the same arithmetic:
-  for XLA's cost analysis, which counts a loop's body once."""
-  _UNROLLED[0] = True
-  try:
-    yield
-  finally:
-    _UNROLLED[0] = False
+from msjax.kernels.options import KernelOptions
 
 
 class Stage(NamedTuple):
@@ -119,11 +91,9 @@ def interpolation_windows(in_rows: int, out_rows: int, out_starts: np.ndarray, r
   return Windows(np.stack([w[:, s:s + span] for w, s in zip(windows, starts)]), starts)
 
 
-def plan(in_rows: int, stages: Sequence[Stage], row_bytes: int, band_bytes: int | None = None):
-  """Bands of about `band_bytes` (default `BAND_BYTES`, read when called) of the
-  last stage (`row_bytes` per upsampled row of one image): (rows per band, one
-  Windows per stage, first to last)."""
-  band_bytes = BAND_BYTES if band_bytes is None else band_bytes
+def plan(in_rows: int, stages: Sequence[Stage], row_bytes: int, band_bytes: int):
+  """Bands of about `band_bytes` of the last stage (`row_bytes` per upsampled
+  row of one image): (rows per band, one Windows per stage, first to last)."""
   out_rows = stages[-1].size[0]
   count = int(np.clip(-(-out_rows * row_bytes // band_bytes), 1, out_rows))
   rows = -(-out_rows // count)
@@ -155,13 +125,13 @@ def conv_column_taps(in_size: int, out_size: int, kernel_width: int = 3):
   return np.concatenate(tap_indices, 1), np.concatenate(tap_weights, 1).astype(np.float32)
 
 
-def _conv_then_upsample_columns(x_rows, kernel, taps):
+def _conv_then_upsample_columns(x_rows, kernel, taps, options: KernelOptions):
   """`[B, rows + 2, w, C]` -> `[B, rows, W, D]`: the 3x3 conv (column padding 1)
   of the column-upsampled map, as a `[3, 1, C, 3 D]` conv on the w columns
   and the 6-tap resampling of `conv_column_taps`."""
   kh, kw, c, d = kernel.shape
   stacked = jnp.transpose(kernel, (0, 2, 1, 3)).reshape(kh, 1, c, kw * d)  # [i, 1, c, (j, d)]
-  y = conv.conv2d(x_rows, stacked, ((0, 0), (0, 0)), True)  # [B, rows, w, kw D], in the bands' loop
+  y = conv.conv2d(x_rows, stacked, ((0, 0), (0, 0)), True, options)  # [B, rows, w, kw D], in the bands' loop
   y = y.reshape(*y.shape[:2], y.shape[2] * kw, d)
   return layers.resample_axis(y, 2, *taps)
 
@@ -187,82 +157,89 @@ def _interpolate_rows(x_rows, rows):
   return jnp.einsum("rs,bswc->brwc", rows.astype(x_rows.dtype), x_rows)
 
 
-def _unfused_stage(x_rows, rows, kernel, taps, bias, outputs, relu):
-  x_rows = _conv_then_upsample_columns(_interpolate_rows(x_rows, rows), kernel, taps) + bias
-  if relu:
-    x_rows = nn.relu(x_rows)
-  return x_rows if outputs is None else jnp.einsum("brwc,cn->brwn", x_rows, outputs[0]) + outputs[1]
+def _stage(x_rows, rows, kernel, taps, bias, relu: bool, conv_first: bool, options: KernelOptions):
+  """One stage on a band, its ops one after another: `[B, span, w, C]` ->
+  `[B, rows, W, D]`. `rows`: the stage's rows of the interpolation
+  (`_interpolate_rows`). `conv_first`: the conv before the column upsample,
+  with `taps` from `conv_column_taps` (else layers.linear_taps' taps)."""
+  x_rows = _interpolate_rows(x_rows, rows)  # [B, rows + 2, w, C]
+  if conv_first:
+    x_rows = _conv_then_upsample_columns(x_rows, kernel, taps, options)
+  else:
+    x_rows = layers.resample_axis(x_rows, 2, *taps)  # [B, rows + 2, W, C]: the halo pads the rows
+    x_rows = conv.conv2d(x_rows, kernel, ((0, 0), (1, 1)), True, options)  # in the bands' loop
+  x_rows = x_rows + bias
+  return nn.relu(x_rows) if relu else x_rows
 
 
-def _fused_stage(x_rows, rows, kernel, taps, bias, outputs, relu):
+def _project(x_rows, outputs):
+  """The 1x1 conv after the last stage: `[B, rows, W, D]` -> `[B, rows, W, n]`."""
+  return jnp.einsum("brwc,cn->brwn", x_rows, outputs[0]) + outputs[1]
+
+
+def _fused_stage(x_rows, rows, kernel, taps, bias, outputs, relu, options: KernelOptions):
   """A conv-first stage on a band, `[B, span, w, C]` -> `[B, rows, W, D]`,
   and after the last stage the 1x1 conv `outputs` (-> `[B, rows, W, n]`),
   in one pass on CPU (msjax/kernels/conv.py's `upsample_output`: only its
-  output is written)."""
+  output is written); `_stage`'s ops on another platform."""
+  def unfused(x, r, k, b, o):
+    x = _stage(x, r, k, taps, b, relu, True, options)
+    return x if o is None else _project(x, o)
   return lax.platform_dependent(
       x_rows, rows, kernel, bias, outputs,
-      cpu=lambda x, r, k, b, o: cpu_conv.upsample_output(x, r, k, taps, b, o, relu),
-      default=lambda x, r, k, b, o: _unfused_stage(x, r, k, taps, b, o, relu))
+      cpu=lambda x, r, k, b, o: cpu_conv.upsample_output(x, r, k, taps, b, o, relu), default=unfused)
 
 
-def _band(x_rows, interpolations, weights, stages, column_taps, conv_first):
+def _band(x_rows, interpolations, weights, stages, column_taps, conv_first, options: KernelOptions):
   """One band: the input's rows `[B, span, w, C]` -> `[B, rows, W, n]`.
   `interpolations[k]`: stage k's rows of the interpolation (`_interpolate_rows`).
   `conv_first[k]`: stage k convolves before its column upsample, with
   `column_taps[k]` from `conv_column_taps` (else layers.linear_taps)."""
-  *convs, (out_kernel, out_bias) = weights
+  *convs, outputs = weights
   for k, (stage, interpolation, (kernel, bias), taps, first) in enumerate(zip(stages, interpolations, convs,
                                                                                column_taps, conv_first)):
     last = k == len(stages) - 1
     if first and isinstance(interpolation, tuple) and cpu_conv.upsample_output_supported(
-        x_rows, kernel, bias, out_kernel if last else None):
-      x_rows = _fused_stage(x_rows, interpolation, kernel, taps, bias, (out_kernel, out_bias) if last else None,
-                            stage.relu)
+        x_rows, kernel, bias, outputs[0] if last else None, options):
+      x_rows = _fused_stage(x_rows, interpolation, kernel, taps, bias, outputs if last else None, stage.relu,
+                            options)
       if last:
         return x_rows
       continue
-    x_rows = _interpolate_rows(x_rows, interpolation)  # [B, rows + 2, w, C]
-    if first:
-      x_rows = _conv_then_upsample_columns(x_rows, kernel, taps)
-    else:
-      x_rows = layers.resample_axis(x_rows, 2, *taps)  # [B, rows + 2, W, C]: the halo pads the rows
-      x_rows = conv.conv2d(x_rows, kernel, ((0, 0), (1, 1)), True)  # in the bands' loop
-    x_rows = x_rows + bias
-    if stage.relu:
-      x_rows = nn.relu(x_rows)
-  return jnp.einsum("brwc,cn->brwn", x_rows, out_kernel) + out_bias
+    x_rows = _stage(x_rows, interpolation, kernel, taps, bias, stage.relu, first, options)
+  return _project(x_rows, outputs)
 
 
-def output_layers(x, stages: Sequence[Stage], convs, outputs, band_bytes: int | None = None):
+def output_layers(x, stages: Sequence[Stage], convs, outputs, options: KernelOptions = KernelOptions()):
   """x `[B, h, w, C]` -> `[B, H, W, n]`, (H, W) the last stage's size: each
   stage with its conv in `convs` (kernel `[3, 3, C_in, C_out]`, bias
-  `[C_out]`), then a 1x1 conv with `outputs` = (kernel `[C_last, n]`, bias `[n]`)."""
+  `[C_out]`), then a 1x1 conv with `outputs` = (kernel `[C_last, n]`, bias
+  `[n]`); bands of `options.band_bytes`, the kernels `options` chooses."""
   stages = tuple(Stage(tuple(int(s) for s in st.size), bool(st.relu)) for st in stages)
   b, in_h, in_w, _ = x.shape
   out_h, out_w = stages[-1].size
   n = outputs[0].shape[-1]
-  rows, windows = plan(in_h, stages, out_w * convs[-1][0].shape[2] * x.dtype.itemsize, band_bytes)
+  rows, windows = plan(in_h, stages, out_w * convs[-1][0].shape[2] * x.dtype.itemsize, options.band_bytes)
   widths = [in_w] + [s.size[1] for s in stages]
-  upsample_first = [False] * len(stages)
+  upsample_first = [False] * len(stages)  # the backward's stages: upsample, then the 3x3 conv
   column_taps = [layers.linear_taps(widths[k], widths[k + 1], True, None) for k in range(len(stages))]
   # The forward's stages: conv first where the columns are upsampled (w < W).
-  conv_first = [CONV_BEFORE_COLUMN_UPSAMPLE and widths[k] < widths[k + 1] for k in range(len(stages))]
+  conv_first = [widths[k] < widths[k + 1] for k in range(len(stages))]
   forward_taps = [conv_column_taps(widths[k], widths[k + 1], convs[k][0].shape[1]) if first else taps
                   for k, (first, taps) in enumerate(zip(conv_first, column_taps))]
   interpolations = tuple(jnp.asarray(w.interpolation) for w in windows)
-  forward_rows = tuple(tuple(map(jnp.asarray, row_taps(w.interpolation))) if ROW_TAPS else jnp.asarray(w.interpolation)
-                       for w in windows)
+  forward_rows = tuple(tuple(map(jnp.asarray, row_taps(w.interpolation))) for w in windows)
   starts, span = jnp.asarray(windows[0].starts), windows[0].interpolation.shape[-1]
   rows_of = lambda a, start: lax.dynamic_slice_in_dim(a, start, span, axis=1)
   band = lambda x_rows, interpolation_k, weights: _band(x_rows, interpolation_k, weights, stages, column_taps,
-                                                        upsample_first)
+                                                        upsample_first, options)
   forward_band = lambda x_rows, interpolation_k, weights: _band(x_rows, interpolation_k, weights, stages,
-                                                                forward_taps, conv_first)
+                                                                forward_taps, conv_first, options)
 
   @jax.custom_vjp
   def banded(x, weights):
     one = lambda k: forward_band(rows_of(x, k[0]), k[1], weights)
-    if _UNROLLED[0]:
+    if options.unrolled_bands:
       per_band = jnp.stack([one(jax.tree.map(lambda a: a[i], (starts, forward_rows)))
                             for i in range(len(windows[0].starts))])
     else:

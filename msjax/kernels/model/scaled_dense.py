@@ -11,7 +11,7 @@ Here only the input is kept:
   is `sum_k kernel[k, n] * H[k, n] + bias[n] * sum_m d_y[m, n]` with
   `H = x^T d_y`, and `H * gamma` is the kernel's gradient: no extra product;
 - the GELU is recomputed from h in the backward, tied to the incoming
-  gradient (msjax/models/recompute.py).
+  gradient (msjax/kernels/model/recompute.py).
 """
 
 from __future__ import annotations
@@ -29,8 +29,8 @@ from msjax.kernels.model import matmul, recompute
 def scaled_dense(a, kernel, bias, gamma, activation=None, dot_general=lax.dot_general):
   """`(activation(a) @ kernel + bias) * gamma`: a `[..., k]`, kernel `[k, n]`,
   bias and gamma `[n]` -> `[..., n]`; `activation` None or an elementwise
-  function (msjax.models.gelu.exact_gelu); the product by `dot_general`
-  (msjax/models/matmul.py's for rounded matmuls)."""
+  function (msjax/kernels/model/gelu.py's exact_gelu); the product by `dot_general`
+  (msjax/kernels/model/matmul.py's for rounded matmuls)."""
   x = a if activation is None else activation(a)
   return (matmul.dense_product(dot_general, x, kernel) + bias) * gamma
 

@@ -10,7 +10,8 @@ msjax's kernel (`token_attention`, forward and backward).
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+import functools
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -23,6 +24,7 @@ from msjax.kernels.model.attention import token_attention
 from msjax.kernels.model.gelu import exact_gelu
 from msjax.kernels.model.layer_norm import LayerNorm, LayerNormWeights, layer_norm, layer_norm_dense
 from msjax.kernels.model.scaled_dense import scaled_dense
+from msjax.kernels.options import KernelOptions
 
 dense_init = nn.initializers.truncated_normal(0.02)
 
@@ -35,7 +37,8 @@ def dense(features: int, name: str, dtype, matmul_dtype):
 class Attention(nn.Module):
   heads: int
   dtype: Any = jnp.float32
-  matmul_dtype: Any = None  # see msjax/models/matmul.py
+  matmul_dtype: Any = None  # see msjax/kernels/model/matmul.py
+  options: KernelOptions = KernelOptions()
 
   @nn.compact
   def __call__(self, x, norm, gamma):  # [B, N, D], norm1's (scale, bias), the LayerScale after proj [D]
@@ -43,7 +46,7 @@ class Attention(nn.Module):
     # The fused qkv's output axis is laid out (3, heads, head_dim), as in torch.
     qkv = NormDense(3 * d, self.dtype, self.matmul_dtype, name="qkv")(x, norm)
     return ScaledDense(d, None, self.dtype, self.matmul_dtype, name="proj")(
-        token_attention(qkv, self.heads), gamma)
+        token_attention(qkv, self.heads, self.options), gamma)
 
 
 def _dense_parameters(module: nn.Module, in_features: int, features: int):
@@ -54,7 +57,7 @@ def _dense_parameters(module: nn.Module, in_features: int, features: int):
 
 class NormDense(nn.Module):
   """`nn.Dense(features)(LayerNorm(x))` with nn.Dense's parameters (the norm's
-  are the caller's), the gradient of msjax.models.layer_norm.layer_norm_dense."""
+  are the caller's), the gradient of layer_norm.py's layer_norm_dense."""
   features: int
   dtype: Any = jnp.float32
   matmul_dtype: Any = None
@@ -69,7 +72,7 @@ class NormDense(nn.Module):
 
 class ScaledDense(nn.Module):
   """`nn.Dense(features)(activation(a)) * gamma` with nn.Dense's parameters and
-  the gradient of msjax.models.scaled_dense (it keeps only a)."""
+  the gradient of scaled_dense.py's scaled_dense (it keeps only a)."""
   features: int
   activation: Any = None
   dtype: Any = jnp.float32
@@ -124,6 +127,7 @@ class Block(nn.Module):
   dtype: Any = jnp.float32
   attention: str = "xla"
   matmul_dtype: Any = None
+  options: KernelOptions = KernelOptions()
 
   @nn.compact
   def __call__(self, x):  # [B, N, D]
@@ -133,7 +137,7 @@ class Block(nn.Module):
     d = x.shape[-1]
     # The norms are applied inside the Dense layers after them (NormDense).
     norm = lambda name: LayerNormWeights(name=name)(d)
-    x = x + Attention(self.heads, self.dtype, self.matmul_dtype, name="attn")(
+    x = x + Attention(self.heads, self.dtype, self.matmul_dtype, self.options, name="attn")(
         x, norm("norm1"), LayerScale(name="ls1")(d))
     if self.ffn == "swiglu":
       ffn = SwiGLU(swiglu_hidden(d, self.mlp_ratio), self.dtype, self.matmul_dtype, name="mlp")
@@ -143,11 +147,23 @@ class Block(nn.Module):
     return x + mlp(x, norm("norm2"), LayerScale(name="ls2")(d))
 
 
+@functools.cache
+def _block_with(options: KernelOptions):
+  """`Block` with `options` as its default: msjax/models/vit.py's DINOv2
+  builds its blocks with the reference's arguments only."""
+  if options == KernelOptions():
+    return Block
+  return type("Block", (Block,), {"__annotations__": {"options": KernelOptions}, "options": options,
+                                  "__module__": __name__})
+
+
 class DINOv2(vit.DINOv2):
-  """msjax/models/vit.py's DINOv2 with the fused Block and LayerNorm above."""
+  """msjax/models/vit.py's DINOv2 with the fused Block and LayerNorm above;
+  `options`: which of msjax's CPU kernels run (msjax/kernels/options.py)."""
+  options: KernelOptions = KernelOptions()
 
   def block_class(self):
-    return Block
+    return _block_with(self.options)
 
   def norm_class(self):
     return LayerNorm
