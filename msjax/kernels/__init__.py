@@ -13,4 +13,8 @@ measured slower (docs/BENCHMARKS.md).
 `library.py` compiles them on first use and falls back to XLA's ops, with
 one warning, where they cannot be built; `MSJAX_CPU_KERNELS=0` turns them
 off. GPUs and TPUs never run them.
+
+`model/` is the CPU form of msjax/models' networks that calls them (model
+config `impl="cpu"`); `options.py`'s `KernelOptions`, passed down as an
+argument (model config `cpu_kernels`), says which of them run.
 """

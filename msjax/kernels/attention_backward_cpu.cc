@@ -5,7 +5,7 @@
 // [..., H, N, 1], and the gradient d_out [..., N, H * D] -> d_qkv
 // [..., N, 3 * H * D], in the layouts of the forward (attention_cpu.cc).
 // The weights are recomputed from q, k and the log-sum-exp, as in
-// msjax/models/attention.py's backward:
+// msjax/kernels/model/attention.py's backward:
 //   P = exp(q k^T / sqrt(D) - lse),  d_v = P^T d_out,  dP = d_out v^T,
 //   dS = P (dP - rowsum(d_out * out)),  d_q = dS k / sqrt(D),  d_k = dS^T q / sqrt(D).
 //

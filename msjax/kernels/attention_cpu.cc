@@ -4,7 +4,7 @@
 // qkv [..., N, 3 * H * D] (torch's fused qkv layout: (3, heads, head_dim) on the
 // last axis) -> out [..., N, H * D] (heads merged, the proj layer's input) and
 // the per-query log-sum-exp [..., H, N, 1] that the backward recomputes the
-// weights from (msjax/models/attention.py).
+// weights from (msjax/kernels/model/attention.py).
 //
 // Why a kernel: XLA:CPU runs each head as a `q k^T` product that writes all
 // N x N logits (7.5 MB at 1370 tokens), a pass for their sum and a second

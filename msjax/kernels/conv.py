@@ -72,18 +72,12 @@ def winograd_tile(x, kernel, padding, options: KernelOptions = KernelOptions()) 
   down the rows) and for a 3x3 one with outputs at least
   `options.winograd_wide` wide, else 2.
 
-  Measured here (bench/conv_winograd.py, batch 1 and 8), against the direct
-  kernel: m = 4 took 0.3-0.6x its time at the heads' maps of 148x148 and
-  up, m = 2 0.4-0.7x. At 74x74 and below the two tiles were within this
-  VM's noise of each other (calls of 1-10 ms), and the transformed kernel
-  (590 KB for 64 to 64 channels at m = 4, 262 KB at m = 2) is read again for
-  each row of tiles, a few tiles' work where the map is narrow. With 384
-  input channels (layer4_rn, 19x19, 3.5 MB transformed) both were up to
-  2-3x slower at batch 1. In the `auto` program WINOGRAD_WIDE = 32 and 64
-  took the same time (bench/ab_setting.py). The output layers' 3x1 convs
-  (`[B, ~60, 148 or 296, 64 or 32]` to 96 channels) took 0.62-0.66x the
-  direct kernel's time with m = 4, and 0.85x at batch 8 and 296 columns,
-  where writing the output is most of it.
+  Why (the timings are bench/conv_winograd.py's, in docs/BENCHMARKS.md):
+  both tiles beat the direct kernel on the heads' large maps, m = 4 the
+  more; the transformed kernel (590 KB for 64 to 64 channels at m = 4,
+  262 KB at m = 2) is read again for each row of tiles, which costs more
+  than it saves where the map is narrow or, with many input channels
+  (layer4_rn's 384: 3.5 MB transformed), where it leaves the cache.
   """
   if not (options.winograd and kernel.shape[2] <= options.winograd_max_channels
           and winograd_supported(x, kernel, padding, options)):

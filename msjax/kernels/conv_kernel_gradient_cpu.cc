@@ -8,7 +8,7 @@
 //   dK[i, j, c, d] = sum_{y, x} x_pad[y + i, x + j, c] dy[y, x, d].
 //
 // Why a kernel: XLA:CPU ran this at ~15 GFLOP/s, and msjax's XLA form
-// (msjax/models/conv.py: all taps as one product of stacked copies) at
+// (msjax/kernels/model/conv.py: all taps as one product of stacked copies) at
 // ~50-70, against ~90 for PyTorch's. Here, for a row i of taps, the kw
 // taps' C channels of one padded input pixel are kw * C contiguous floats,
 // and the next output pixel's are C floats further on: so for an output row

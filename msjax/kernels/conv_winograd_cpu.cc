@@ -9,7 +9,7 @@
 //   y[y0, x0, d] = sum_{i, j, c} x_pad[y0 + i, x0 + j, c] K[i, j, c, d].
 // For a [3, 1] kernel, U is [n, 1, C, D] (U[a, 0] = (G K[:, 0])[a]) and the
 // tiles are m rows by one column: n / m multiplies per output where the
-// direct conv has 3 (msjax/models/output_layers.py's conv before the column
+// direct conv has 3 (msjax/kernels/model/output_layers.py's conv before the column
 // upsample).
 //
 // Why: the DPT heads' 3x3 convs ran at ~135-156 GFLOP/s in the direct kernel
@@ -36,7 +36,7 @@
 // Two more targets share the transforms and the products:
 // - msjax_conv_winograd_fused: y = act(conv(x or max(x, 0)) + bias (+ a
 //   residual)), a DPT residual conv unit's convs with its ReLUs, biases and
-//   sum (msjax/models/residual_unit.py);
+//   sum (msjax/kernels/model/residual_unit.py);
 // - msjax_conv_upsample_output: a DPT output stage in one pass (below).
 
 #include <algorithm>
@@ -328,7 +328,7 @@ ffi::Error ConvWinograd(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buff
 
 // y = act(conv(x or max(x, 0)) + bias (+ residual)): a DPT residual conv
 // unit's two convs with the ReLUs, biases and the residual sum that XLA ran
-// as passes of their own over the maps (msjax/models/residual_unit.py).
+// as passes of their own over the maps (msjax/kernels/model/residual_unit.py).
 ffi::Error ConvWinogradFused(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> u,
                              ffi::Buffer<ffi::F32> bias, std::optional<ffi::Buffer<ffi::F32>> residual, int64_t top,
                              int64_t left, bool relu_input, bool relu_output, ffi::ResultBuffer<ffi::F32> y) {
@@ -348,7 +348,7 @@ ffi::Error ConvWinogradFused(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi:
 }
 
 // A stage of a DPT head's output layers in one pass
-// (msjax/models/output_layers.py, the forward's conv before the column
+// (msjax/kernels/model/output_layers.py, the forward's conv before the column
 // upsample): the conv's input rows interpolated from x's (2 taps a row),
 // the [3, 1] conv with K's column taps stacked as output channels (F(4, 3)
 // down the rows, to y [rows, w, S D]), then per output pixel (row, q) of

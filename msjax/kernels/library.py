@@ -82,8 +82,8 @@ def build(compiler: str | None = None) -> str:
   # Built in a temporary directory and renamed: processes building at once
   # never load a half-written library.
   with tempfile.TemporaryDirectory(dir=os.path.dirname(path)) as work:
-    # One compiler per source, all at once (a cold build took 21 s with the
-    # four compiled one after another), then one link.
+    # One compiler per source, all at once (a cold build one source after
+    # another took several times as long), then one link.
     objects = [os.path.join(work, f"{name}.o") for name in SOURCES]
     commands = [[compiler, *FLAGS, "-I", jax.ffi.include_dir(), "-I", os.path.dirname(os.path.dirname(_HERE)),
                  "-c", os.path.join(_HERE, name), "-o", obj] for name, obj in zip(SOURCES, objects)]

@@ -6,22 +6,18 @@ per image per layer, 1.1 GB for a batch of 2 over 12 layers, and more in the
 temporaries around it. As flash attention does, the gradient here saves only
 the output and the per-query log-sum-exp `[B, heads, N]` and recomputes the
 weights from q and k: one more `q k^T` product per layer, for 2 GB less
-planned memory in a 12-layer chain at batch 2 and no slower on XLA:CPU.
+planned memory in a 12-layer chain at batch 2.
 
 The products are two matmuls with the scale on q and a float32 softmax,
-normalized after the second product (one ViT-S layer at 518x518 4-9% faster
-on CPU than normalizing the weights: paired medians of 25 alternating runs,
-batch 1 and 2): on
-XLA:CPU `jax.nn.dot_product_attention` lowered to vmapped reductions that
+normalized after the second product (N x head_dim divides instead of N x N):
+on XLA:CPU `jax.nn.dot_product_attention` lowered to vmapped reductions that
 took half of the ViT-S forward (bench/xla_profile.py, docs/BENCHMARKS.md).
 On CPU the forward and the backward run one (image, head) at a time
-(`lax.map`): XLA fuses each head's products and softmax into one kernel, and
-one head's weights (7.5 MB at 1370 tokens) stay nearer the cache than all
-heads' (the ViT-S forward 8-16% faster on CPU, measured in one process
-against the batched form). The backward works on the transposed weights
-`[keys, queries]`, so that none of its four products contracts the weights'
-leading axis: one ViT-S layer's backward at 518x518, batch 2, took 77 ms
-against 193 ms batched (the train step 12% faster).
+(`lax.map`, `KernelOptions.per_head_attention`): XLA fuses each head's
+products and softmax into one kernel, and one head's weights (7.5 MB at
+1370 tokens) stay nearer the cache than all heads'. The backward works on
+the transposed weights `[keys, queries]`, so that none of its four products
+contracts the weights' leading axis, which XLA:CPU runs slowly.
 
 The recomputation is tied to the incoming gradient (`recompute.after`): left
 free, XLA:CPU ran every layer's `q k^T` during the forward and kept all 12
@@ -29,9 +25,8 @@ free, XLA:CPU ran every layer's `q k^T` during the forward and kept all 12
 the ViT blocks call, on the fused qkv projection and in its layout. Its
 forward and backward on x86-64 CPUs with AVX2 and FMA are msjax's own
 kernels (msjax/kernels/attention_cpu.cc and attention_backward_cpu.cc, XLA
-FFI custom calls: one ViT-S layer's forward and backward at 518x518, batch 2,
-0.6-0.8x the time of XLA's per-head form here and ~0.8x PyTorch's flash
-attention); the forms here run elsewhere.
+FFI custom calls, faster than XLA's per-head form: docs/BENCHMARKS.md),
+where `KernelOptions` has them; XLA's forms here run otherwise.
 """
 
 from __future__ import annotations
@@ -75,8 +70,7 @@ def _softmax_products(q, k, v):
 def _forward_per_head(q, k, v):
   """`_forward_dense` one (image, head) at a time: the `[N, N]` weights of
   one head stay closer to the cache than those of all heads at once. q is
-  scaled before the loop (a head's forward 5% faster than scaling it in
-  each iteration)."""
+  scaled once, before the loop, not in each iteration."""
   b, h, n, d = q.shape
   per_head = lambda x: x.reshape(b * h, n, x.shape[-1])
   out, log_sum_exp = lax.map(lambda qkv: _softmax_products(*qkv),
@@ -134,11 +128,10 @@ def _gradients(q, k, v, out, log_sum_exp, d_out, per_head_on_cpu: bool = True):
 
 
 def _gradients_per_head(q, k, v, log_sum_exp, row, d_out):
-  """`_gradients_dense` one (image, head) at a time, key-major: 2.5x faster on
-  XLA:CPU than batched over heads (one ViT-S layer's backward at 518x518,
-  batch 2: 77 against 193 ms). One head's `[N, N]` products (7.5 MB) stay
-  nearer the cache, and with the weights transposed d_v and d_k are plain
-  products, not ones that contract the weights' leading axis."""
+  """`_gradients_dense` one (image, head) at a time, key-major, for XLA:CPU:
+  one head's `[N, N]` products (7.5 MB at 1370 tokens) stay nearer the
+  cache, and with the weights transposed d_v and d_k are plain products,
+  not ones that contract the weights' leading axis."""
   b, h, n, d = q.shape
   per_head = lambda x: x.reshape(b * h, n, x.shape[-1])
   grads = lax.map(lambda args: _head_gradients(*args),
@@ -183,8 +176,8 @@ def _token_attention_fwd(qkv, heads, options):
 
 def _token_forward(qkv, heads, options: KernelOptions):
   """(out `[B, N, width]`, log-sum-exp `[B, heads, N, 1]`): on CPU msjax's
-  kernel where it runs (msjax/kernels/attention_cpu.cc: one ViT-S layer's
-  forward at 518x518 1.5x faster than XLA's per-head form), else XLA's."""
+  kernel (msjax/kernels/attention_cpu.cc) where it runs and
+  `options.attention_forward`, else XLA's."""
   def xla(qkv):
     out, log_sum_exp = _forward(*_split_heads(qkv, heads), options.per_head_attention)
     return _merge_heads(out), log_sum_exp
@@ -195,9 +188,9 @@ def _token_forward(qkv, heads, options: KernelOptions):
 
 
 def _token_attention_bwd(heads, options, residuals, d_out):
-  """qkv's gradient: on CPU msjax's kernel where it runs
-  (msjax/kernels/attention_backward_cpu.cc: one ViT-S layer's backward at
-  518x518, batch 2, 0.83x the time of XLA's per-head form), else XLA's."""
+  """qkv's gradient: on CPU msjax's kernel
+  (msjax/kernels/attention_backward_cpu.cc) where it runs and
+  `options.attention_backward`, else XLA's."""
   def xla(qkv, out, log_sum_exp, d_out):
     # `_gradients` ties q, k and v to d_out, so the split is not the forward's:
     # else XLA merged the two and kept the forward's q and k besides qkv.

@@ -3,8 +3,9 @@
 XLA:CPU differentiates `lax.conv_general_dilated` with respect to its kernel
 as a convolution over `[C, H, W, B]` layouts: the input and the output
 gradient are both transposed so that the batch is the minor axis, and that
-convolution runs at ~15 GFLOP/s (bench/conv_grad.py). For the DPT heads'
-convs at full resolution it was the largest part of the train step.
+convolution runs far below the machine's matmul rate (bench/conv_grad.py,
+docs/BENCHMARKS.md). For the DPT heads' convs at full resolution it was the
+largest part of the train step.
 
 The kernel gradient is a sum of shifted products,
 
@@ -27,14 +28,14 @@ where the channels fit their register tile:
   or Winograd's form in conv_winograd_cpu.cc for most 3x3 and 3x1 kernels:
   msjax/kernels/conv.py's `winograd_tile`) XLA's convolution, where the
   output has a multiple of 16 channels.
-All of the DPT heads' 3x3 convs qualify. Elsewhere on CPU (`lax.platform_dependent`)
-this form runs for maps of at least `options.min_chunks` chunks per image
-(msjax/kernels/options.py); smaller
-maps and GPUs and TPUs keep XLA's ops.
+All of the DPT heads' 3x3 convs qualify, where `KernelOptions`
+(msjax/kernels/options.py) has them. Elsewhere on CPU (`lax.platform_dependent`)
+this form runs for maps of at least `options.min_chunks` chunks per image;
+smaller maps and GPUs and TPUs keep XLA's ops.
 
 `Conv` is a drop-in for `flax.linen.Conv` with stride 1: the same parameter
 names, shapes and initializers, so checkpoints and the DAv2 converter do
-not change. A 1x1 `Conv` is a matmul over channels, which XLA:CPU runs 2-5x
+not change. A 1x1 `Conv` is a matmul over channels, which XLA:CPU runs
 faster than the same convolution, forward and backward.
 """
 
@@ -81,8 +82,8 @@ def kernel_gradient(x, dy, kernel_shape: Sequence[int], padding: Padding, chunk:
   j instead, it pairs x's row r + i W_pad with dy's row r - j: so x stacked
   over its kh row shifts `[rows, kh C_in]` times dy stacked over its kw
   shifts `[rows, kw C_out]` is one product whose `[kh C_in, kw C_out]` blocks
-  are all kh kw taps. Products with a `[96, 96]` output (3x3, 32 channels in
-  and out) ran at 170-189 GFLOP/s here, nine with `[32, 32]` ones at ~55."""
+  are all kh kw taps: one product with a `[96, 96]` output (3x3, 32
+  channels in and out) runs nearer the matmul rate than nine `[32, 32]` ones."""
   kh, kw = kernel_shape[:2]
   b, c, d = x.shape[0], x.shape[-1], dy.shape[-1]
   xp = jnp.pad(x, ((0, 0), *padding, (0, 0)))
@@ -125,9 +126,9 @@ def conv2d(x, kernel, padding: Padding, in_loop: bool = False, options: KernelOp
   which kernels run (msjax/kernels/options.py).
 
   `in_loop`: the conv runs inside a loop body (msjax/kernels/model/output_layers.py).
-  There XLA:CPU ran its own kernel gradient 40-100x slower than at the top
-  level (bench numbers in docs/BENCHMARKS.md), so the chunked one is used
-  for maps of any size, the map (a band) as one chunk."""
+  There XLA:CPU ran its own kernel gradient much slower than at the top
+  level (docs/BENCHMARKS.md), so the chunked one is used for maps of any
+  size, the map (a band) as one chunk."""
   return _conv(x, kernel, padding, options)
 
 
@@ -139,7 +140,7 @@ def input_gradient(dy, kernel, padding: Padding, options: KernelOptions = Kernel
   """dx of a stride-1 conv: dy `[B, Ho, Wo, C_out]` convolved with the flipped,
   transposed kernel. Written out, not taken from autodiff: inside a loop body
   (msjax/kernels/model/output_layers.py) XLA:CPU ran autodiff's form, a reversed
-  kernel with swapped feature dimensions, ~40x slower than this."""
+  kernel with swapped feature dimensions, much slower than this."""
   kh, kw = kernel.shape[:2]
   flipped = jnp.flip(kernel, (0, 1)).swapaxes(2, 3)  # [kh, kw, C_out, C_in]
   (top, bottom), (left, right) = padding
@@ -152,16 +153,15 @@ def _conv2d_bwd(padding, in_loop, options, residuals, dy):
   xla_gradient = lambda x, dy: jax.vjp(lambda k: _xla_conv(x, k, padding), kernel)[1](dy)[0]
   if cpu_conv.supported(x, dy, kernel.shape, padding, options):
     # msjax's kernel (msjax/kernels/conv_kernel_gradient_cpu.cc) at every
-    # map size: 0.3-0.5x the time of the XLA form below at the DPT heads'
-    # shapes, batch 2. It reads x as it is, so nothing waits for dy.
+    # map size, faster than the XLA form below at the DPT heads' shapes.
+    # It reads x as it is, so nothing waits for dy.
     kernel_gradient_cpu = lambda x, dy: cpu_conv.kernel_gradient(x, dy, kernel.shape, padding).astype(kernel.dtype)
     return dx, lax.platform_dependent(x, dy, cpu=kernel_gradient_cpu, default=xla_gradient)
   if not in_loop and x.shape[1] * x.shape[2] < options.min_chunks * _chunk_rows(kernel.shape[0] * x.shape[-1],
                                                                                options.chunk_bytes):
     return dx, xla_gradient(x, dy)  # a small map: XLA's is as fast (bench/conv_grad.py)
-  # In a loop body the map is a band (options.band_bytes): as one chunk,
-  # the train step's bands took 0.23 s of kernel gradients against 0.45 s in
-  # ~1 MB chunks (an inner loop of small copies).
+  # In a loop body the map is a band (options.band_bytes), taken as one
+  # chunk: in chunks, the inner loop of small copies cost more than it saved.
   whole_map = (x.shape[1] + sum(padding[0])) * (x.shape[2] + sum(padding[1]))
   # Only XLA:CPU's kernel gradient is slow; GPUs and TPUs keep their own.
   # x tied to dy: else XLA pads and flattens x during the forward and keeps

@@ -2,10 +2,9 @@
 
 On CPUs with AMX (Intel Sapphire Rapids and later) XLA:CPU multiplies on
 the AMX tiles only a bfloat16 dot that accumulates into float32
-(`preferred_element_type=float32`). On this machine a 2048^3 matmul ran at
-763 GFLOP/s that way (bench/matmul.py; 1069 in a one-off), against 198 in
-float32 and 175 for a bfloat16 dot that returns bfloat16, which is what
-`dtype="bfloat16"` alone gives.
+(`preferred_element_type=float32`): several times the float32 rate, and
+that of a bfloat16 dot that returns bfloat16, which is what
+`dtype="bfloat16"` alone gives (bench/matmul.py, docs/BENCHMARKS.md).
 XLA:CPU ignores `precision` and the dot algorithm presets (a float32 dot
 gave identical results under every one), so the rounding is explicit here.
 
@@ -49,9 +48,8 @@ def _rounded_matmul_bwd(matmul_dtype, residuals, d_out):
   # The gradient products are rounded the same way, so they run on AMX too.
   # Autodiff's own transpose multiplies the float32 cotangent by the bfloat16
   # operand, which XLA:CPU runs as a float32 dot, and rounds the gradient to
-  # bfloat16 after it: as accurate, but forward + gradients of a
-  # [2, 1370, 384] x [384, 1536] layer took 83.5 ms that way, 41.6 ms here
-  # and 95.5 ms in float32 (docs/BENCHMARKS.md).
+  # bfloat16 after it: as accurate, but about as slow as float32
+  # (docs/BENCHMARKS.md).
   x, kernel, (x_dtype, kernel_dtype) = residuals
   d_x = _product(d_out, kernel, matmul_dtype, "...n,kn->...k")
   d_kernel = _product(x.reshape(-1, x.shape[-1]), d_out.reshape(-1, d_out.shape[-1]),

@@ -42,9 +42,11 @@ and read each of them again (18-45 MB a band at batch 8).
 The backward recomputes and differentiates the upsample-then-conv form: its
 3x3 kernel gradient has msjax's CPU kernel, the [3, 1] conv's does not (kw
 C_in is not a multiple of 6), and autodiff of the conv-first form was
-1.3-2.8x slower. A custom VJP that recomputed conv first and took the
-upsample-then-conv's gradients was slower too: 598 against 531 ms for the
-two stages at 518x518, batch 2.
+slower, as was a custom VJP that recomputed conv first and took the
+upsample-then-conv's gradients (docs/BENCHMARKS.md).
+
+Band size, kernels and an unrolled loop for XLA's cost analysis are
+`KernelOptions` fields (msjax/kernels/options.py).
 """
 
 from __future__ import annotations
@@ -149,9 +151,9 @@ def row_taps(interpolation: np.ndarray):
 def _interpolate_rows(x_rows, rows):
   """`[B, span, w, C]` -> `[B, r, w, C]` by a band's rows of the interpolation:
   the dense `[r, span]` matrix, or its taps (indices, weights `[r, 2]`,
-  `row_taps`): two row reads per output row, the forward's way (2.3-3.8x
-  faster than the matmul over a head's bands, batch 1 and 8; its gradient
-  would be a scatter, so the backward keeps the matmul)."""
+  `row_taps`): two row reads per output row, the forward's way (faster than
+  the matmul; its gradient would be a scatter, so the backward keeps the
+  matmul)."""
   if isinstance(rows, tuple):
     return layers.gather_sum(x_rows, 1, *rows)
   return jnp.einsum("rs,bswc->brwc", rows.astype(x_rows.dtype), x_rows)
