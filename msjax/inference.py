@@ -221,17 +221,22 @@ class Predictor:
     self._predict = _DEPTH_FUNCTIONS[key]
 
   @classmethod
-  def from_checkpoint(cls, directory: str, *, matmul_dtype: str | None = None, **kwargs) -> "Predictor":
+  def from_checkpoint(cls, directory: str, *, matmul_dtype: str | None = None, impl: str | None = None,
+                      **kwargs) -> "Predictor":
     """A Predictor of a checkpoint directory or a training workdir (its latest checkpoint).
 
     `matmul_dtype` 'bfloat16' runs the encoder's Dense layers on bfloat16
-    inputs (faster on CPUs with AMX; msjax/models/matmul.py), None the
-    checkpoint's own setting.
+    inputs (faster on CPUs with AMX), None the checkpoint's own setting.
+    `impl` 'reference' | 'cpu' | 'auto' picks the model's implementation
+    (msjax/models/impl.py), None the checkpoint's own (default 'auto').
     """
     params, model_config = checkpoint.load_model(directory)
-    if matmul_dtype is not None:
+    if matmul_dtype is not None or impl is not None:
       model_config = model_config.copy_and_resolve_references()
+    if matmul_dtype is not None:
       model_config.matmul_dtype = matmul_dtype
+    if impl is not None:
+      model_config.impl = impl
     name = model_config.get("name")
     if name not in ("metric_solver", "one_head"):
       raise ValueError(f"{directory}: model config name {name!r} is not a depth model of msjax "

@@ -1,5 +1,6 @@
 """msjax one_head == transformers' Depth Anything V2-S (random weights), and the
-same weights in the official checkpoint format give the same result.
+same weights in the official checkpoint format give the same result, for both
+implementations of the model (`impl="reference"` and `"cpu"`).
 
 Transformers interpolates DINOv2's position embeddings to an exact size (no
 offset), the official code with `scale_factor=(g + 0.1) / 37`. At 518x518 no
@@ -23,6 +24,7 @@ from msjax.models import build_model
 
 MAX_DEPTH = 20
 SIZES = [(518, 518), (364, 518)]
+IMPLS = ("reference", "cpu")  # the model TPUs and GPUs run, and its CPU form
 
 
 def official_interpolate_pos_encoding(embeddings, height, width):
@@ -65,8 +67,8 @@ def hf_forward(model, images):
   return feats, out.predicted_depth.numpy()
 
 
-def msjax_forward(params, config, images):
-  model = build_model(config)
+def msjax_forward(params, config, images, impl):
+  model = build_model(config, impl=impl)
 
   @jax.jit
   def run(x):
@@ -90,13 +92,14 @@ def assert_same(ours, ref):
   assert np.max(np.abs(depth - ref_depth) / ref_depth) <= 1e-4
 
 
+@pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
-def test_hf_parity(hf_model, size):
+def test_hf_parity(hf_model, size, impl):
   params, config = dav2.params_from_hf(hf_model.state_dict(), relative=False, max_depth=MAX_DEPTH)
   assert config.encoder == "vits"
   config.interpolate_offset = 0.0  # what transformers computes
   images = images_of(size)
-  assert_same(msjax_forward(params, config, images), hf_forward(hf_model, images))
+  assert_same(msjax_forward(params, config, images, impl), hf_forward(hf_model, images))
 
 
 def official_state_dict(hf_model):
@@ -139,7 +142,8 @@ def official_state_dict(hf_model):
   return out
 
 
-def test_official_format_parity(hf_model, monkeypatch):
+@pytest.mark.parametrize("impl", IMPLS)
+def test_official_format_parity(hf_model, monkeypatch, impl):
   state_dict = official_state_dict(hf_model)
   params, config = dav2.params_from_dav2_official(state_dict, relative=False, max_depth=MAX_DEPTH)
   assert config.interpolate_offset == 0.1
@@ -147,7 +151,7 @@ def test_official_format_parity(hf_model, monkeypatch):
   monkeypatch.setattr(embeddings, "interpolate_pos_encoding",
                       official_interpolate_pos_encoding(embeddings, 0, 0))
   images = images_of((364, 518))
-  assert_same(msjax_forward(params, config, images), hf_forward(hf_model, images))
+  assert_same(msjax_forward(params, config, images, impl), hf_forward(hf_model, images))
   # And back: the exported state_dict is the official one.
   exported = dav2.to_official_state_dict(params)
   assert sorted(exported) == sorted(state_dict)

@@ -70,8 +70,11 @@ def reference(solver, images):
 
 @pytest.mark.parametrize("overrides,atol", [
     (dict(), 0), (dict(dtype="bfloat16"), 0.1), (dict(matmul_dtype="bfloat16"), 0.02),
-    (dict(remat=True), 1e-6), (dict(anchor_dim=8, anchors=(3.0, 30.0, 60.0)), None)],
-    ids=["float32", "bfloat16", "bfloat16_matmuls", "remat", "anchor_dim"])
+    (dict(remat_policy="full"), 1e-6), (dict(remat_policy="dots_saveable", impl="reference"), 1e-5),
+    (dict(dtype="bfloat16", impl="reference"), 0.1), (dict(impl="reference"), 1e-5),
+    (dict(anchor_dim=8, anchors=(3.0, 30.0, 60.0)), None)],
+    ids=["float32", "bfloat16", "bfloat16_matmuls", "remat", "remat_dots_reference", "bfloat16_reference",
+         "reference", "anchor_dim"])
 def test_metric_solver_shapes_and_ranges(solver, reference, images, overrides, atol):
   config = tiny_config("metric_solver", **overrides)
   params = leaves_like(config, solver[1])
@@ -175,6 +178,34 @@ def test_bad_configs_and_inputs(one_head_params):
   model = build_model(tiny_config("one_head"))
   with pytest.raises(ValueError, match="multiples of 14"):
     jax.eval_shape(model.apply, {"params": one_head_params}, jnp.zeros((1, 40, 56, 3)))
+  with pytest.raises(ValueError, match="impl 'tpu'"):
+    build_model(tiny_config("one_head", impl="tpu"))
+  with pytest.raises(ValueError, match="attention 'flash'"):
+    build_model(tiny_config("one_head", attention="flash"))
+  with pytest.raises(ValueError, match="remat_policy 'some'"):
+    build_model(tiny_config("one_head", remat_policy="some"))
+  model = build_model(tiny_config("one_head", attention="cudnn", impl="cpu"))
+  with pytest.raises(ValueError, match="impl 'cpu' runs msjax's own attention kernel"):
+    jax.eval_shape(model.apply, {"params": one_head_params}, jnp.zeros((1, 28, 28, 3)))
+
+
+def test_impl_and_the_older_config_keys():
+  # "auto" is the CPU form on a CPU (these tests' devices), the reference elsewhere.
+  cpu, = {d.platform for d in jax.devices()}
+  assert cpu == "cpu"
+  assert build_model(tiny_config()).impl == "cpu"
+  assert build_model(tiny_config(impl="reference")).impl == "reference"
+  assert build_model(tiny_config(impl="reference"), impl="cpu").impl == "cpu"
+
+  class Accelerator:  # what build_model reads of a device: a TPU topology's have platform "tpu"
+    platform = "tpu"
+  assert build_model(tiny_config(), devices=[Accelerator()]).impl == "reference"
+  older = dict(tiny_config())
+  for key in ("impl", "attention", "remat_policy"):
+    del older[key]  # a checkpoint written before the keys existed
+  assert build_model(dict(older, remat=True)).remat_policy == "full"
+  model = build_model(older)
+  assert (model.remat_policy, model.attention, model.impl) == ("none", "xla", "cpu")
 
 
 def count_transformers(width, heads, neck, fusion):

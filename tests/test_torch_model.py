@@ -145,10 +145,11 @@ def exported(request, tmp_path_factory):
   return config, params, torch_model.MetricSolverTorch.from_pretrained(path)
 
 
+@pytest.mark.parametrize("impl", ("reference", "cpu"))
 @pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
-def test_metric_solver_matches_msjax(exported, size):
+def test_metric_solver_matches_msjax(exported, size, impl):
   config, params, torch_net = exported
-  model = build_model(config)
+  model = build_model(config, impl=impl)
   x = images(size)
   want = jax.tree.map(np.asarray, jax.jit(
       lambda p, x: model.apply({"params": p}, x, method="multi_anchor"))(params, x))

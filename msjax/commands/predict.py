@@ -58,6 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--matmul-dtype", choices=("float32", "bfloat16"), default=None,
                       help="the encoder's Dense layers on bfloat16 inputs with float32 accumulation: "
                            "faster on CPUs with AMX (default: the checkpoint's setting)")
+  parser.add_argument("--impl", choices=("auto", "reference", "cpu"), default=None,
+                      help="the model's implementation: 'reference' (what TPUs and GPUs run), 'cpu' "
+                           "(msjax's CPU kernels), 'auto' (cpu on a CPU) (default: the checkpoint's, else auto)")
 
 
 def expand_inputs(inputs: list[str]) -> tuple[list[tuple[str, str]], list[str]]:
@@ -127,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
   from msjax.inference import Predictor
   try:
     predictor = Predictor.from_checkpoint(args.checkpoint, input_size=args.input_size,
-                                          matmul_dtype=args.matmul_dtype)
+                                          matmul_dtype=args.matmul_dtype, impl=args.impl)
     anchor = args.anchor
     predictor.anchor_mode(anchor)
   except Exception as e:  # orbax, JSON and config errors alike: report, do not trace back

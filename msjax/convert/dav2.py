@@ -242,8 +242,9 @@ def metric_solver_from_dav2(params_one_head, model_config_one_head,
       head_out_channels=tuple(src["head_out_channels"]),
       interpolate_offset=src.get("interpolate_offset", 0.1), dtype=src.get("dtype", "float32"),
       matmul_dtype=src.get("matmul_dtype", "float32"),
-      remat=src.get("remat", False), anchors=tuple(float(a) for a in anchors),
-      anchor_dim=anchor_dim)
+      remat_policy=src.get("remat_policy") or ("full" if src.get("remat") else "none"),
+      attention=src.get("attention") or "xla", impl=src.get("impl") or "auto",
+      anchors=tuple(float(a) for a in anchors), anchor_dim=anchor_dim)
   key = jax.random.key(seed) if isinstance(seed, int) else seed
   params = flax.core.unfreeze(init_params(config, key))
   one_head = flax.core.unfreeze(params_one_head)

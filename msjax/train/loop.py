@@ -92,7 +92,7 @@ def train(config, workdir: str) -> dict:
   parallel.check_batch_size(config.batch_size, mesh)
   main = parallel.is_main_process()
   model_config = config.model
-  model = build_model(model_config)
+  model = build_model(model_config, devices=mesh.devices.flat)
   loss_config = config.get("loss") or {}
   total = int(config.total_steps)
   optimizer, schedules = make_optimizer(config.optimizer, total)

@@ -1,0 +1,112 @@
+"""`impl="cpu"` (msjax/kernels/model) against `impl="reference"` (msjax/models).
+
+One parameter tree, both implementations: every output of MetricSolver (one
+anchor per example, `multi_anchor`, `auto_heads`) within 1e-5 of the output's
+scale, and the gradient of the Metric-Solver loss with respect to every
+parameter within 1e-4 of that leaf's scale. Random weights with every leaf
+non-zero (tests/random_weights.py), so the anchor projections and the mask
+conv count too. The tiny config runs at three grids; ViT-S at 518x518 is slow.
+"""
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from msjax import losses
+from msjax.models import build_model, model_config, tiny_config
+
+from random_weights import random_params
+
+OUTPUT_TOL = 1e-5
+GRADIENT_TOL = 1e-4
+METHODS = ("__call__", "multi_anchor", "auto_heads")
+
+
+def max_rel(want, got):
+  want, got = np.asarray(want, np.float64), np.asarray(got, np.float64)
+  return float(np.max(np.abs(want - got)) / np.max(np.abs(want)))
+
+
+def images(size, batch, seed=0):
+  return jnp.asarray(np.random.default_rng(seed).normal(size=(batch, *size, 3)), jnp.float32)
+
+
+def outputs(config, impl, params, x, method):
+  model = build_model(config, impl=impl)
+  if method == "__call__":
+    anchor_idx = jnp.arange(x.shape[0], dtype=jnp.int32) % len(config.anchors)
+    return jax.jit(model.apply)({"params": params}, x, anchor_idx)
+  return jax.jit(lambda p, x: model.apply({"params": p}, x, method=method))(params, x)
+
+
+def gradients(config, impl, params, x):
+  """d(Metric-Solver loss)/d(params), one anchor per example, a depth map that
+  puts pixels on both sides of every anchor."""
+  model = build_model(config, impl=impl)
+  b, h, w = x.shape[:3]
+  anchor_idx = jnp.arange(b, dtype=jnp.int32) % len(config.anchors)
+  anchors = jnp.asarray(config.anchors, jnp.float32)[anchor_idx]
+  depth = jnp.broadcast_to(jnp.geomspace(0.5, 200.0, w, dtype=jnp.float32), (b, h, w))
+  valid = jnp.ones((b, h, w), bool)
+
+  def loss(p):
+    out = model.apply({"params": p}, x, anchor_idx)
+    return losses.metric_solver_loss(out, depth, valid, anchors, k=config.k)[0]
+
+  return jax.jit(jax.grad(loss))(params)
+
+
+def assert_outputs_agree(config, params, x):
+  for method in METHODS:
+    want = outputs(config, "reference", params, x, method)
+    got = outputs(config, "cpu", params, x, method)
+    assert sorted(want) == sorted(got) == ["far", "mask_logit", "near"]
+    for key in want:
+      assert want[key].shape == got[key].shape, (method, key)
+      assert np.asarray(want[key]).std() > 1e-3, (method, key)  # not a constant map
+      assert max_rel(want[key], got[key]) <= OUTPUT_TOL, (method, key, max_rel(want[key], got[key]))
+
+
+def assert_gradients_agree(config, params, x):
+  want = flax.traverse_util.flatten_dict(gradients(config, "reference", params, x))
+  got = flax.traverse_util.flatten_dict(gradients(config, "cpu", params, x))
+  assert sorted(want) == sorted(got)
+  compared = 0
+  for path, g in want.items():
+    if "mask_token" in path or np.max(np.abs(np.asarray(g))) == 0:
+      continue  # no gradient on either side (checked: the other side is zero too)
+    assert max_rel(g, got[path]) <= GRADIENT_TOL, (path, max_rel(g, got[path]))
+    compared += 1
+  for path, g in got.items():
+    if np.max(np.abs(np.asarray(want[path]))) == 0:
+      np.testing.assert_array_equal(np.asarray(g), 0, err_msg=str(path))
+  assert compared > 0.9 * len(want)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+  config = tiny_config()
+  return config, random_params(config, seed=0)
+
+
+@pytest.mark.parametrize("size", [(28, 28), (42, 56), (70, 42)])
+def test_tiny_outputs_agree(tiny, size):
+  config, params = tiny
+  assert_outputs_agree(config, params, images(size, batch=2))
+
+
+def test_tiny_gradients_agree(tiny):
+  config, params = tiny
+  assert_gradients_agree(config, params, images((42, 56), batch=2, seed=1))
+
+
+@pytest.mark.slow
+def test_vits_518_agree():
+  # Two anchors keep the 518-pixel multi-anchor runs short; the tiny model covers the pool of 8.
+  config = model_config("metric_solver", encoder="vits", anchors=(2.0, 20.0))
+  params = random_params(config, seed=2)
+  x = images((518, 518), batch=1, seed=2)
+  assert_outputs_agree(config, params, x)
+  assert_gradients_agree(config, params, x)
