@@ -70,6 +70,7 @@ def build_model(model_config, impl: str | None = None, devices=None):
       impl=resolve_impl(config, impl, devices),
       cpu_kernels=implementations.cpu_kernel_options(config.get("cpu_kernels")),
   )
+  implementations.modules(common["impl"])  # a missing implementation fails here, not at the first apply
   if name == "metric_solver":
     anchors = tuple(float(a) for a in config["anchors"])
     return MetricSolver(anchors=anchors, anchor_dim=config.get("anchor_dim"), **common)
