@@ -1,4 +1,4 @@
-"""msjax.models.output_layers: the banded upsample-and-conv stages against a
+"""msjax/kernels/model/output_layers.py: the banded upsample-and-conv stages against a
 float64 NumPy reference, their gradients against autodiff of the whole-map
 computation, and the memory the banding saves."""
 
@@ -11,6 +11,7 @@ from jax import lax
 from msjax.models import layers
 from msjax.kernels.model import output_layers
 from msjax.kernels.model.output_layers import Stage
+from msjax.kernels.options import KernelOptions
 
 
 def numpy_upsample(x, size):
@@ -74,17 +75,22 @@ CASES = [
 BAND_BYTES = (1, 700, 1 << 30)
 
 
-@pytest.mark.parametrize("conv_first", (True, False))
+def banded(band_bytes: int, **options):
+  return KernelOptions(band_bytes=band_bytes, **options)
+
+
+@pytest.mark.parametrize("fused", (True, False))
 @pytest.mark.parametrize("band_bytes", BAND_BYTES)
 @pytest.mark.parametrize("shape,stages,channels,n", CASES)
-def test_values_match_numpy(shape, stages, channels, n, band_bytes, conv_first, monkeypatch):
-  """Both forms of a stage: the conv before the column upsample (the forward's
-  default where the columns are upsampled) and after it."""
-  monkeypatch.setattr(output_layers, "CONV_BEFORE_COLUMN_UPSAMPLE", conv_first)
+def test_values_match_numpy(shape, stages, channels, n, band_bytes, fused):
+  """The forward's stages (the conv before the column upsample where the
+  columns are upsampled, after it where they are not), with and without the
+  fused output stage where its kernel runs (16 channels)."""
   rng = np.random.default_rng(0)
   x = jnp.asarray(rng.normal(size=shape), jnp.float32)
   convs, outputs = make_weights(rng, channels, n)
-  got = jax.jit(lambda x: output_layers.output_layers(x, stages, convs, outputs, band_bytes))(x)
+  options = banded(band_bytes, fused_output_stage=fused)
+  got = jax.jit(lambda x: output_layers.output_layers(x, stages, convs, outputs, options))(x)
   ref = numpy_reference(x, stages, convs, outputs)
   assert got.shape == ref.shape
   np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-5, atol=1e-5)
@@ -97,8 +103,8 @@ def test_gradients_match_autodiff_of_the_whole_map(shape, stages, channels, n, b
   x = jnp.asarray(rng.normal(size=shape), jnp.float32)
   convs, outputs = make_weights(rng, channels, n)
   d_out = jnp.asarray(rng.normal(size=shape[:1] + stages[-1].size + (n,)), jnp.float32)
-  banded = lambda x, c, o: output_layers.output_layers(x, stages, c, o, band_bytes)
-  ours = jax.jit(lambda *a: jax.vjp(banded, *a)[1](d_out))(x, convs, outputs)
+  in_bands = lambda x, c, o: output_layers.output_layers(x, stages, c, o, banded(band_bytes))
+  ours = jax.jit(lambda *a: jax.vjp(in_bands, *a)[1](d_out))(x, convs, outputs)
   theirs = jax.vjp(lambda x, c, o: whole_map(x, stages, c, o), x, convs, outputs)[1](d_out)
   for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs)):
     assert a.shape == b.shape and a.dtype == b.dtype
@@ -108,7 +114,7 @@ def test_gradients_match_autodiff_of_the_whole_map(shape, stages, channels, n, b
 def test_band_windows_cover_each_row_once():
   """Each band's interpolation rows sum to 1 inside the image and 0 in the halo outside it."""
   rows, windows = output_layers.plan(37, (Stage((74, 74), False), Stage((518, 518), True)),
-                                     row_bytes=518 * 32 * 4)
+                                     row_bytes=518 * 32 * 4, band_bytes=KernelOptions().band_bytes)
   assert 518 / rows >= 4  # a 518x518 output comes in several bands at the default size
   first, last = windows
   checks = [(last, np.arange(len(last.starts)) * rows, rows, 518, 74),  # the conv rows of each band
@@ -123,7 +129,8 @@ def test_band_windows_cover_each_row_once():
 
 def test_row_taps_rebuild_the_windows():
   """The forward's 2 taps a row (indices, weights) add up to the dense windows the backward uses."""
-  _, windows = output_layers.plan(37, (Stage((74, 74), False), Stage((518, 518), True)), row_bytes=518 * 32 * 4)
+  _, windows = output_layers.plan(37, (Stage((74, 74), False), Stage((518, 518), True)), row_bytes=518 * 32 * 4,
+                                  band_bytes=KernelOptions().band_bytes)
   for w in windows:
     indices, weights = output_layers.row_taps(w.interpolation)
     assert indices.shape == weights.shape == w.interpolation.shape[:2] + (2,)
@@ -142,7 +149,7 @@ def test_bfloat16_follows_float32():
   x = jnp.asarray(rng.normal(size=shape), jnp.float32)
   convs, outputs = make_weights(rng, channels, n)
   bf16 = lambda t: jax.tree.map(lambda a: a.astype(jnp.bfloat16), t)
-  f = lambda x, c, o: output_layers.output_layers(x, stages, c, o, 700)
+  f = lambda x, c, o: output_layers.output_layers(x, stages, c, o, banded(700))
   ref = f(x, convs, outputs)
   got, vjp = jax.vjp(f, *bf16((x, convs, outputs)))
   assert got.dtype == jnp.bfloat16
@@ -166,31 +173,30 @@ def test_banding_bounds_the_planned_memory_of_the_gradient():
     return compiled.memory_analysis().temp_size_in_bytes
 
   full_map = 2 * 192 * 192 * 16 * 4  # one [B, H, W, C] float32 tensor
-  banded = temp_bytes(lambda x, c, o: output_layers.output_layers(x, stages, c, o, 192 * 16 * 4 * 16))
-  one_band = temp_bytes(lambda x, c, o: output_layers.output_layers(x, stages, c, o, 1 << 30))
+  in_bands = temp_bytes(lambda x, c, o: output_layers.output_layers(x, stages, c, o, banded(192 * 16 * 4 * 16)))
+  one_band = temp_bytes(lambda x, c, o: output_layers.output_layers(x, stages, c, o, banded(1 << 30)))
   whole = temp_bytes(lambda x, c, o: whole_map(x, stages, c, o))
   assert whole > 3 * full_map and one_band > 3 * full_map
-  assert banded < whole / 2 and banded < one_band / 3, (banded / full_map, one_band / full_map, whole / full_map)
+  assert in_bands < whole / 2 and in_bands < one_band / 3, (in_bands / full_map, one_band / full_map,
+                                                           whole / full_map)
 
 
-@pytest.mark.parametrize("conv_first", (True, False))
-def test_unrolled_counts_every_band_for_the_cost_analysis(conv_first, monkeypatch):
+def test_unrolled_bands_count_every_band_for_the_cost_analysis():
   """XLA counts a loop's body once: banded, the FLOP count falls short of the
-  convs' own; traced within unrolled() it counts every band (the same values).
+  convs' own; with `unrolled_bands` it counts every band (the same values).
   Conv first, a stage's 3x3 conv runs as a [3, 1, C, 3 D] conv on its input's w
   columns: w / W of the multiply-adds."""
-  monkeypatch.setattr(output_layers, "CONV_BEFORE_COLUMN_UPSAMPLE", conv_first)
   rng = np.random.default_rng(4)
   shape, stages, channels, n = CASES[0]  # [2, 5, 6, 4] -> (10, 12) 4 -> 3 -> (29, 31) 3 -> 5 -> 2
   x = jnp.asarray(rng.normal(size=shape), jnp.float32)
   convs, outputs = make_weights(rng, channels, n)
-  columns = (6, 12) if conv_first else (12, 31)  # the columns each stage's conv runs on
+  columns = (6, 12)  # the columns each stage's conv runs on
   conv_flops = 2 * 2 * (10 * columns[0] * 9 * 4 * 3 + 29 * columns[1] * 9 * 3 * 5 + 29 * 31 * 5 * 2)
-  f = lambda: jax.jit(lambda x: output_layers.output_layers(x, stages, convs, outputs, 700))
-  banded, banded_values = f().lower(x).compile().cost_analysis()["flops"], f()(x)
-  with output_layers.unrolled():
-    g = f()
-    unrolled = g.lower(x).compile().cost_analysis()["flops"]
-  np.testing.assert_allclose(g(x), banded_values, rtol=1e-6, atol=1e-6)
+  f = lambda unrolled: jax.jit(lambda x: output_layers.output_layers(
+      x, stages, convs, outputs, banded(700, unrolled_bands=unrolled)))
+  banded_flops, banded_values = f(False).lower(x).compile().cost_analysis()["flops"], f(False)(x)
+  unrolled_flops = f(True).lower(x).compile().cost_analysis()["flops"]
+  np.testing.assert_allclose(f(True)(x), banded_values, rtol=1e-6, atol=1e-6)
   # Above the convs' count: the resamplings (6 taps a pixel, conv first) and the bands' halos.
-  assert banded < conv_flops / 2 < conv_flops <= unrolled < 2 * conv_flops, (banded, unrolled, conv_flops)
+  assert banded_flops < conv_flops / 2 < conv_flops <= unrolled_flops < 2 * conv_flops, (
+      banded_flops, unrolled_flops, conv_flops)
