@@ -1,4 +1,5 @@
-"""msjax.models.layers: torch-compatible resizing and normalization."""
+"""msjax.models.layers: torch-compatible resizing and normalization; the CPU
+head's resize by gathers (msjax/kernels/model/resample.py)."""
 
 import jax
 import jax.numpy as jnp
@@ -7,6 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from msjax.kernels.model import resample
 from msjax.models import layers
 
 
@@ -68,8 +70,8 @@ def test_bicubic_scale_factor_matches_torch(grid):
     ("bilinear", True, (37, 29)), ("bilinear", False, (5, 4)), ("bicubic", False, (20, 7)),
     ("bicubic", True, (4, 30))])
 def test_resize_gradient_matches_torch(image, mode, align_corners, size):
-  # The gradient is a hand-written transposed resampling (custom_vjp): check
-  # it against torch's autograd, up and down, with border taps.
+  # Autodiff of the interpolation-matrix product against torch's autograd,
+  # up and down, with border taps.
   cotangent = np.random.default_rng(3).normal(size=(2, *size, 3)).astype(np.float32)
   resize = layers.resize_bilinear if mode == "bilinear" else layers.resize_bicubic
   _, vjp = jax.vjp(lambda x: resize(x, size, align_corners=align_corners), jnp.asarray(image))
@@ -78,6 +80,21 @@ def test_resize_gradient_matches_torch(image, mode, align_corners, size):
   out = F.interpolate(x, size=size, mode=mode, align_corners=align_corners)
   out.backward(torch.from_numpy(cotangent.transpose(0, 3, 1, 2).copy()))
   np.testing.assert_allclose(ours, x.grad.numpy().transpose(0, 2, 3, 1), atol=1e-5)
+
+
+@pytest.mark.parametrize("align_corners,size", [(True, (37, 29)), (False, (5, 4)), (True, (4, 30))])
+def test_cpu_gather_resize_matches_torch(image, align_corners, size):
+  """The CPU head's bilinear resize by gathers, its gradient a hand-written
+  transposed resampling (custom_vjp): values and gradients against torch."""
+  cotangent = np.random.default_rng(4).normal(size=(2, *size, 3)).astype(np.float32)
+  ours, vjp = jax.vjp(lambda x: resample.resize_bilinear(x, size, align_corners=align_corners),
+                      jnp.asarray(image))
+  grad = np.asarray(jax.jit(vjp)(jnp.asarray(cotangent))[0])
+  x = torch.from_numpy(image.transpose(0, 3, 1, 2).copy()).requires_grad_()
+  out = F.interpolate(x, size=size, mode="bilinear", align_corners=align_corners)
+  out.backward(torch.from_numpy(cotangent.transpose(0, 3, 1, 2).copy()))
+  np.testing.assert_allclose(np.asarray(ours), out.detach().numpy().transpose(0, 2, 3, 1), atol=1e-5)
+  np.testing.assert_allclose(grad, x.grad.numpy().transpose(0, 2, 3, 1), atol=1e-5)
 
 
 def test_normalize_images():

@@ -73,9 +73,9 @@ def _cubic_taps(in_size, out_size, align_corners, scale_factor):
 
 
 def gather_sum(x, axis: int, indices, weights):
-  """out[..., j, ...] = sum_t weights[j, t] * x[..., indices[j, t], ...]; the
-  taps `[out, T]` are NumPy constants or traced arrays (a band's rows,
-  msjax/models/output_layers.py)."""
+  """out[..., j, ...] = sum_t weights[j, t] * x[..., indices[j, t], ...]: a
+  resampling by its taps `[out, T]` (NumPy constants or traced arrays), as
+  gathers."""
   shape = [1] * x.ndim
   shape[axis] = weights.shape[0]
   out = 0
@@ -85,43 +85,22 @@ def gather_sum(x, axis: int, indices, weights):
   return out
 
 
-def _transposed_taps(indices: np.ndarray, weights: np.ndarray, in_size: int):
-  """The taps of the transposed resampling: for each input pixel, the output
-  pixels that read it and their weights, zero-padded to the largest count."""
-  out_idx = np.repeat(np.arange(indices.shape[0]), indices.shape[1])
-  in_idx, w = indices.ravel(), weights.ravel()
-  order = np.argsort(in_idx, kind="stable")
-  counts = np.bincount(in_idx, minlength=in_size)
-  rank = np.arange(in_idx.size) - np.repeat(np.cumsum(counts) - counts, counts)
-  t_indices = np.zeros((in_size, counts.max()), np.int64)
-  t_weights = np.zeros((in_size, counts.max()), np.float32)
-  t_indices[in_idx[order], rank] = out_idx[order]
-  t_weights[in_idx[order], rank] = w[order]
-  return t_indices, t_weights
+def interpolation_matrix(indices: np.ndarray, weights: np.ndarray, in_size: int) -> np.ndarray:
+  """The dense `[out, in]` matrix of a resampling given by its taps `[out, T]`."""
+  matrix = np.zeros((indices.shape[0], in_size), np.float32)
+  np.add.at(matrix, (np.arange(indices.shape[0])[:, None], indices), weights)
+  return matrix
 
 
 def resample_axis(x, axis: int, indices: np.ndarray, weights: np.ndarray):
-  """Resampling along `axis` by a few taps per output pixel, as gathers.
-
-  The gradient is the transposed resampling, also as gathers: autodiff of a
-  gather gives a scatter-add, and a product with the dense [out, in]
-  interpolation matrix (jax.image's way) costs out*in per pixel; on CPU both
-  were several times slower than this (DPT's 296 -> 518 upsample).
-  """
-  t_indices, t_weights = _transposed_taps(indices, weights, x.shape[axis])
-
-  @jax.custom_vjp
-  def resample(x):
-    return gather_sum(x, axis, indices, weights)
-
-  def resample_fwd(x):
-    return resample(x), None
-
-  def resample_bwd(_, grad):
-    return (gather_sum(grad, axis, t_indices, t_weights),)
-
-  resample.defvjp(resample_fwd, resample_bwd)
-  return resample(x)
+  """Resampling along `axis` as a product with its `[out, in]` interpolation
+  matrix: one MXU-friendly matmul on TPU and GPU, and its gradient the
+  transposed product. HIGHEST precision keeps float32 inputs exact on TPU,
+  whose default float32 matmul rounds to bfloat16."""
+  matrix = jnp.asarray(interpolation_matrix(indices, weights, x.shape[axis]), x.dtype)
+  moved = jnp.moveaxis(x, axis, -1)
+  out = jnp.einsum("...i,oi->...o", moved, matrix, precision=jax.lax.Precision.HIGHEST)
+  return jnp.moveaxis(out, -1, axis)
 
 
 def _resize(x, size, taps_fn, align_corners, scale_factor):

@@ -16,9 +16,8 @@ from typing import Any, Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
-from msjax.kernels.model import anchor_term, conv, output_layers, residual_unit
+from msjax.kernels.model import anchor_term, conv, output_layers, resample, residual_unit
 from msjax.kernels.options import KernelOptions
-from msjax.models import layers
 from msjax.models.conditioning import condition_on_anchor
 from msjax.models.dpt import HIDDEN_FEATURES, PAD1
 from msjax.models.vit import PATCH
@@ -94,7 +93,7 @@ class FeatureFusionBlock(nn.Module):
     if not upsample:
       return x
     size = (2 * x.shape[1], 2 * x.shape[2]) if size is None else size
-    return layers.resize_bilinear(x, size, align_corners=True)
+    return resample.resize_bilinear(x, size, align_corners=True)
 
 
 class Scratch(nn.Module):

@@ -20,7 +20,7 @@ cannot move it into the forward (msjax/kernels/model/recompute.py).
 A band's row interpolation is its rows of the `[H, h]` interpolation
 matrix, whose zero rows above and below the image are the next conv's zero
 padding: in the forward as their two taps a row (`row_taps`), in the
-backward as a matmul. Its column interpolation is layers.resample_axis.
+backward as a matmul. Its column interpolation is resample.resample_axis (gathers).
 
 The forward upsamples a band's columns after the conv, not before: the
 conv's column taps j and its channel mixing commute with the (linear,
@@ -61,7 +61,7 @@ from jax import lax
 
 from msjax.kernels import conv as cpu_conv
 from msjax.models import layers
-from msjax.kernels.model import conv
+from msjax.kernels.model import conv, resample
 from msjax.kernels.options import KernelOptions
 
 
@@ -135,7 +135,7 @@ def _conv_then_upsample_columns(x_rows, kernel, taps, options: KernelOptions):
   stacked = jnp.transpose(kernel, (0, 2, 1, 3)).reshape(kh, 1, c, kw * d)  # [i, 1, c, (j, d)]
   y = conv.conv2d(x_rows, stacked, ((0, 0), (0, 0)), True, options)  # [B, rows, w, kw D], in the bands' loop
   y = y.reshape(*y.shape[:2], y.shape[2] * kw, d)
-  return layers.resample_axis(y, 2, *taps)
+  return resample.resample_axis(y, 2, *taps)
 
 
 def row_taps(interpolation: np.ndarray):
@@ -168,7 +168,7 @@ def _stage(x_rows, rows, kernel, taps, bias, relu: bool, conv_first: bool, optio
   if conv_first:
     x_rows = _conv_then_upsample_columns(x_rows, kernel, taps, options)
   else:
-    x_rows = layers.resample_axis(x_rows, 2, *taps)  # [B, rows + 2, W, C]: the halo pads the rows
+    x_rows = resample.resample_axis(x_rows, 2, *taps)  # [B, rows + 2, W, C]: the halo pads the rows
     x_rows = conv.conv2d(x_rows, kernel, ((0, 0), (1, 1)), True, options)  # in the bands' loop
   x_rows = x_rows + bias
   return nn.relu(x_rows) if relu else x_rows
