@@ -1,4 +1,4 @@
-"""msjax.models.conv: the chunked kernel gradient against a NumPy reference,
+"""msjax/kernels/model/conv.py: the chunked kernel gradient against a NumPy reference,
 the custom-gradient conv against XLA's own, and the module against nn.Conv."""
 
 import flax.linen as nn
@@ -9,6 +9,9 @@ import pytest
 from jax import lax
 
 from msjax.kernels.model import conv
+from msjax.kernels.options import KernelOptions
+
+DEFAULT = KernelOptions()
 
 
 def numpy_kernel_gradient(x, dy, kh, kw, padding):
@@ -59,7 +62,7 @@ def test_conv2d_value_and_gradients_match_xla(shape):
   dy = jnp.asarray(rng.normal(size=shape[:3] + (16,)), jnp.float32)
   padding = ((1, 1), (1, 1))
   if shape[0] == 2:  # make sure this case exercises the chunked kernel gradient
-    assert shape[1] * shape[2] >= conv.MIN_CHUNKS * conv._chunk_rows(3 * shape[-1])
+    assert shape[1] * shape[2] >= DEFAULT.min_chunks * conv._chunk_rows(3 * shape[-1], DEFAULT.chunk_bytes)
   ours, ours_vjp = jax.vjp(lambda x, k: conv.conv2d(x, k, padding), x, kernel)
   theirs, theirs_vjp = jax.vjp(lambda x, k: xla_conv(x, k, padding), x, kernel)
   # The forward is msjax's Winograd kernel on CPU (F(4x4, 3x3) at 98 columns,
@@ -97,7 +100,7 @@ def test_kernel_gradient_pads_x_in_the_backward():
   """Each layer keeps its input (one map); the kernel gradient's padded,
   flattened copy of it must wait for the backward. Untied from dy, XLA made
   every layer's copy during the forward: 4 more layers planned 8.5 more maps."""
-  assert 256 * 256 >= conv.MIN_CHUNKS * conv._chunk_rows(3 * 8)  # the chunked kernel gradient
+  assert 256 * 256 >= DEFAULT.min_chunks * conv._chunk_rows(3 * 8, DEFAULT.chunk_bytes)  # the chunked kernel gradient
   one_map = 256 * 256 * 8 * 4
   added = _planned_chain_gradient_memory(8) - _planned_chain_gradient_memory(4)
   assert added < 5.5 * one_map, added / one_map
@@ -130,7 +133,7 @@ def test_in_loop_uses_the_chunked_kernel_gradient_on_small_maps():
   x = jnp.asarray(rng.normal(size=(2, 6, 7, 4)), jnp.float32)
   kernel = jnp.asarray(rng.normal(size=(3, 3, 4, 5)), jnp.float32)
   dy = jnp.asarray(rng.normal(size=(2, 6, 7, 5)), jnp.float32)
-  assert 6 * 7 < conv.MIN_CHUNKS * conv._chunk_rows(3 * 4)
+  assert 6 * 7 < DEFAULT.min_chunks * conv._chunk_rows(3 * 4, DEFAULT.chunk_bytes)
   gradient = lambda in_loop: lambda x, k: jax.vjp(
       lambda x, k: conv.conv2d(x, k, ((1, 1), (1, 1)), in_loop), x, k)[1](dy)
   assert "scan" not in str(jax.make_jaxpr(gradient(False))(x, kernel))
