@@ -20,6 +20,7 @@ from msjax.kernels import conv as cpu_conv
 from msjax.kernels import library
 from msjax.kernels.model import conv, output_layers
 from msjax.kernels.model.attention import token_attention
+from msjax.kernels.options import KernelOptions
 from test_conv import numpy_kernel_gradient
 
 # Skipped only where the CPU (or MSJAX_CPU_KERNELS=0) rules the kernels out;
@@ -148,34 +149,33 @@ def test_token_attention_backward_rejects_mismatched_arguments():
 
 
 def _compiled(fn, *args):
-  jax.clear_caches()  # the custom_vjp's traces are cached per function
   return jax.jit(fn).lower(*args).compile()
 
 
 @needs_kernels
-def test_model_attention_uses_the_kernels_and_matches_xla(monkeypatch):
+def test_model_attention_uses_the_kernels_and_matches_xla():
   """token_attention's value and gradient with both kernels, with the
-  forward's alone (XLA's backward from the kernel's log-sum-exp), and with
-  neither: the custom calls where they should be, the same values."""
+  forward's alone (XLA's backward from the kernel's log-sum-exp), the
+  backward's alone (from XLA's) and with neither: the custom calls where
+  `KernelOptions` says, the same values."""
   rng = np.random.default_rng(1)
   heads, head_dim = 2, 32
   qkv = jnp.asarray(rng.normal(size=(2, 53, 3 * heads * head_dim)) * 2, jnp.float32)
   d_out = jnp.asarray(rng.normal(size=(2, 53, heads * head_dim)), jnp.float32)
 
-  def value_and_grad(qkv):
-    out, vjp = jax.vjp(lambda t: token_attention(t, heads), qkv)
+  def value_and_grad(qkv, options):
+    out, vjp = jax.vjp(lambda t: token_attention(t, heads, options), qkv)
     return out, vjp(d_out)[0]
 
   results = {}
-  for forward, backward in ((True, True), (True, False), (False, True)):
-    monkeypatch.setattr(cpu_attention, "ENABLED", forward)
-    monkeypatch.setattr(cpu_attention, "BACKWARD", backward)
-    text = (compiled := _compiled(value_and_grad, qkv)).as_text()
+  for forward, backward in ((True, True), (True, False), (False, True), (False, False)):
+    options = KernelOptions(attention_forward=forward, attention_backward=backward)
+    text = (compiled := _compiled(lambda t: value_and_grad(t, options), qkv)).as_text()
     assert ("msjax_token_attention_forward" in text) == forward
-    assert ("msjax_token_attention_backward" in text) == (forward and backward)
+    assert ("msjax_token_attention_backward" in text) == backward
     results[forward, backward] = compiled(qkv)
-  xla = results[False, True]
-  for kernels in (results[True, True], results[True, False]):
+  xla = results[False, False]
+  for kernels in (results[True, True], results[True, False], results[False, True]):
     for got, want in zip(kernels, xla):
       np.testing.assert_allclose(got, want, atol=3e-5)
   want_out = numpy_attention(np.asarray(qkv), heads)[0]
@@ -386,18 +386,19 @@ def test_conv_winograd_matches_numpy(shape, padding, out_channels, kernel_hw, ti
 
 
 @needs_kernels
-def test_winograd_tile_by_width_and_channels(monkeypatch):
+def test_winograd_tile_by_width_and_channels():
   padding = ((1, 1), (1, 1))
-  tile = lambda h, w, c, d=64, k=(3, 3): cpu_conv.winograd_tile(
-      jnp.zeros((1, h, w, c), jnp.float32), jnp.zeros((*k, c, d), jnp.float32), padding)
+  tile = lambda h, w, c, d=64, k=(3, 3), **options: cpu_conv.winograd_tile(
+      jnp.zeros((1, h, w, c), jnp.float32), jnp.zeros((*k, c, d), jnp.float32), padding, KernelOptions(**options))
   assert tile(148, 148, 64) == 4 and tile(74, 74, 64) == 4 and tile(5, 64, 64) == 4
-  assert tile(37, 37, 64) == 2 and tile(19, 19, 64) == 2 and tile(80, 63, 64) == 2  # narrower than WINOGRAD_WIDE
-  assert tile(19, 19, 384) == 0  # more channels than WINOGRAD_MAX_CHANNELS: the direct kernel
+  assert tile(37, 37, 64) == 2 and tile(19, 19, 64) == 2 and tile(80, 63, 64) == 2  # narrower than winograd_wide
+  assert tile(37, 37, 64, winograd_wide=32) == 4 and tile(74, 74, 64, winograd_wide=75) == 2
+  assert tile(19, 19, 384) == 0  # more channels than winograd_max_channels: the direct kernel
+  assert tile(19, 19, 384, winograd_max_channels=384) == 2
   assert tile(20, 8, 64, d=96, k=(3, 1)) == 4  # a 3x1 kernel: tiles of 4 rows by 1 column, at any width
   assert tile(148, 148, 12) == 0 and tile(148, 148, 64, k=(1, 1)) == 0 and tile(148, 148, 64, d=8) == 0
   assert tile(148, 148, 64, k=(1, 3)) == 0
-  monkeypatch.setattr(cpu_conv, "WINOGRAD", False)
-  assert tile(148, 148, 64) == 0
+  assert tile(148, 148, 64, winograd=False) == 0 and tile(148, 148, 64, conv_forward=False) == 0
 
 
 @needs_kernels
@@ -450,7 +451,7 @@ def test_conv_kernel_gradient_rejects_channels_it_cannot_tile():
 
 
 @needs_kernels
-def test_model_conv_uses_the_kernel_gradient_and_matches_xla(monkeypatch):
+def test_model_conv_uses_the_kernel_gradient_and_matches_xla():
   """conv2d's gradients with the kernel and with the XLA form, against
   XLA's own autodiff of the convolution."""
   rng = np.random.default_rng(3)
@@ -458,32 +459,31 @@ def test_model_conv_uses_the_kernel_gradient_and_matches_xla(monkeypatch):
   kernel = jnp.asarray(rng.normal(size=(3, 3, 32, 16)) * 0.1, jnp.float32)
   dy = jnp.asarray(rng.normal(size=(2, 23, 29, 16)), jnp.float32)
   padding = ((1, 1), (1, 1))
-  gradients = lambda x, k: jax.vjp(lambda x, k: conv.conv2d(x, k, padding), x, k)[1](dy)
+  gradients = lambda options: lambda x, k: jax.vjp(lambda x, k: conv.conv2d(x, k, padding, False, options),
+                                                   x, k)[1](dy)
   want = jax.vjp(lambda x, k: lax.conv_general_dilated(x, k, (1, 1), padding, dimension_numbers=(
       "NHWC", "HWIO", "NHWC")), x, kernel)[1](dy)
   for enabled in (True, False):
-    monkeypatch.setattr(cpu_conv, "ENABLED", enabled)
-    compiled = _compiled(gradients, x, kernel)
+    compiled = _compiled(gradients(KernelOptions(conv_kernel_gradient=enabled)), x, kernel)
     assert ("msjax_conv_kernel_gradient" in compiled.as_text()) == enabled
     for got, expected in zip(compiled(x, kernel), want):
       np.testing.assert_allclose(got, expected, rtol=0, atol=1e-4 * float(jnp.abs(expected).max()))
 
 
 @needs_kernels
-def test_model_conv_runs_the_forward_kernel_in_its_forward_and_input_gradient(monkeypatch):
+def test_model_conv_runs_the_forward_kernel_in_its_forward_and_input_gradient():
   rng = np.random.default_rng(6)
   x = jnp.asarray(rng.normal(size=(2, 15, 20, 16)), jnp.float32)
   kernel = jnp.asarray(rng.normal(size=(3, 3, 16, 32)) * 0.1, jnp.float32)
   dy = jnp.asarray(rng.normal(size=(2, 15, 20, 32)), jnp.float32)
   padding = ((1, 1), (1, 1))
-  value_and_vjp = lambda x, k: (lambda y, vjp: (y, *vjp(dy)))(*jax.vjp(
-      lambda x, k: conv.conv2d(x, k, padding), x, k))
+  value_and_vjp = lambda options: lambda x, k: (lambda y, vjp: (y, *vjp(dy)))(*jax.vjp(
+      lambda x, k: conv.conv2d(x, k, padding, False, options), x, k))
   y, *want = jax.vjp(lambda x, k: lax.conv_general_dilated(x, k, (1, 1), padding, dimension_numbers=(
       "NHWC", "HWIO", "NHWC")), x, kernel)
   want = [y, *want[0](dy)]
   for forward in (True, False):
-    monkeypatch.setattr(cpu_conv, "FORWARD", forward)
-    compiled = _compiled(value_and_vjp, x, kernel)
+    compiled = _compiled(value_and_vjp(KernelOptions(conv_forward=forward)), x, kernel)
     # The forward, and the input gradient (the output gradient convolved with
     # the flipped kernel): 16 and 32 input channels, 20 columns: Winograd
     # with 2x2 tiles.
@@ -623,16 +623,15 @@ def test_conv_upsample_output_matches_numpy(shape, out_width, out_channels, outp
 
 
 @needs_kernels
-def test_conv_upsample_output_runs_where_its_tiles_fit(monkeypatch):
-  supported = lambda c=32, d=32, k=(3, 3), dtype=jnp.float32: cpu_conv.upsample_output_supported(
+def test_conv_upsample_output_runs_where_its_tiles_fit():
+  supported = lambda c=32, d=32, k=(3, 3), dtype=jnp.float32, **options: cpu_conv.upsample_output_supported(
       jnp.zeros((1, 6, 10, c), jnp.float32), jnp.zeros((*k, c, d), dtype), jnp.zeros((d,), jnp.float32),
-      jnp.zeros((d, 2), jnp.float32))
+      jnp.zeros((d, 2), jnp.float32), KernelOptions(**options))
   assert supported() and supported(c=128, d=128) and supported(c=8, d=16)
   assert not supported(c=12) and not supported(c=136)  # C: a multiple of 8, at most 128
   assert not supported(d=24) and not supported(d=8)  # D 8 .. 128 a power of two, 3 D a multiple of 16
   assert not supported(k=(1, 3)) and not supported(dtype=jnp.bfloat16)
-  monkeypatch.setattr(cpu_conv, "UPSAMPLE_OUTPUT", False)
-  assert not supported()
+  assert not supported(fused_output_stage=False)
 
 
 @needs_kernels
@@ -665,18 +664,18 @@ def test_conv_upsample_output_under_vmap_over_images():
 
 @needs_kernels
 @pytest.mark.parametrize("enabled", (True, False))
-def test_output_layers_run_their_last_stage_in_one_kernel(enabled, monkeypatch):
+def test_output_layers_run_their_last_stage_in_one_kernel(enabled):
   """Each of the banded forward's conv-first stages (and the 1x1 conv after
   the last) is one call of msjax_conv_upsample_output where it runs; the
   values do not depend on it."""
-  monkeypatch.setattr(cpu_conv, "UPSAMPLE_OUTPUT", enabled)
   rng = np.random.default_rng(7)
   stages = (output_layers.Stage((10, 12), False), output_layers.Stage((19, 23), True))
   x = jnp.asarray(rng.normal(size=(2, 5, 6, 16)), jnp.float32)
   convs = [(jnp.asarray(rng.normal(size=(3, 3, 16, c)) / 12, jnp.float32),
             jnp.asarray(rng.normal(size=(c,)) * 0.1, jnp.float32)) for c in (16, 32)]
   outputs = (jnp.asarray(rng.normal(size=(32, 2)), jnp.float32), jnp.asarray(rng.normal(size=(2,)), jnp.float32))
-  run = jax.jit(lambda x: output_layers.output_layers(x, stages, convs, outputs, 700))
+  options = KernelOptions(fused_output_stage=enabled, band_bytes=700)
+  run = jax.jit(lambda x: output_layers.output_layers(x, stages, convs, outputs, options))
   text = run.lower(x).compile().as_text()
   assert text.count('custom_call_target="msjax_conv_upsample_output"') == (2 if enabled else 0)
   # The plain form: each stage's rows upsampled (with the conv's zero rows
@@ -733,17 +732,17 @@ def test_conv_winograd_fused_rejects_what_it_cannot_run():
 
 @needs_kernels
 @pytest.mark.parametrize("fused", (True, False))
-def test_residual_unit_fuses_its_forward_and_keeps_the_plain_gradients(fused, monkeypatch):
+def test_residual_unit_fuses_its_forward_and_keeps_the_plain_gradients(fused):
   """The unit's forward is two fused Winograd calls and nothing else on the
   map where the kernel runs; its values are the plain form's, and so are its
   gradients (autodiff of the plain form, not of the fused calls)."""
-  monkeypatch.setattr(cpu_conv, "FUSED", fused)
   from msjax.kernels.model import residual_unit
   rng = np.random.default_rng(8)
   x = jnp.asarray(rng.normal(size=(2, 9, 70, 16)), jnp.float32)
   weights = [jnp.asarray(a, jnp.float32) for a in (rng.normal(size=(3, 3, 16, 16)) / 12, rng.normal(size=16) * 0.1,
                                                      rng.normal(size=(3, 3, 16, 16)) / 12, rng.normal(size=16) * 0.1)]
-  unit = jax.jit(lambda *a: residual_unit.residual_unit(*a))  # a fresh trace: FUSED is read when traced
+  options = KernelOptions(fused_residual_unit=fused)
+  unit = jax.jit(lambda *a: residual_unit.residual_unit(*a, options))
   text = unit.lower(x, *weights).compile().as_text()
   assert text.count('custom_call_target="msjax_conv_winograd_fused"') == (2 if fused else 0)
   assert text.count('custom_call_target="msjax_conv_winograd"') == (0 if fused else 2)
@@ -753,6 +752,36 @@ def test_residual_unit_fuses_its_forward_and_keeps_the_plain_gradients(fused, mo
   want = numpy_conv(hidden, k2, ((1, 1), (1, 1))) + b2 + np.asarray(x, np.float64)
   np.testing.assert_allclose(unit(x, *weights), want, rtol=0, atol=2e-5 * np.abs(want).max())
   loss = lambda f: jax.jit(jax.grad(lambda *a: jnp.sum(f(*a) ** 2), argnums=tuple(range(5))))
-  got, plain = loss(residual_unit.residual_unit)(x, *weights), loss(residual_unit.plain)(x, *weights)
+  got = loss(lambda *a: residual_unit.residual_unit(*a, options))(x, *weights)
+  plain = loss(residual_unit.plain)(x, *weights)
   for a, b in zip(got, plain):
     np.testing.assert_array_equal(a, b)
+
+
+@needs_kernels
+def test_model_config_cpu_kernels_reach_every_kernel():
+  """`model.cpu_kernels` (KernelOptions overrides) chooses the kernels of the
+  whole CPU form: its defaults call each of them, the overrides none; two
+  configs give two programs in one process, with nothing cleared between."""
+  from msjax import models
+  targets = ("msjax_token_attention_forward", "msjax_token_attention_backward", "msjax_conv_winograd_fused",
+             "msjax_conv_upsample_output", "msjax_conv_winograd", "msjax_conv_kernel_gradient")
+  images = jax.ShapeDtypeStruct((1, 28, 42, 3), jnp.float32)
+  anchor = jax.ShapeDtypeStruct((1,), jnp.int32)
+  off = dict(attention_forward=False, attention_backward=False, conv_forward=False, conv_kernel_gradient=False,
+             fused_residual_unit=False, fused_output_stage=False)
+  for overrides, called in ((None, set(targets)), (off, set())):
+    model = models.build_model(models.tiny_config(impl="cpu", cpu_kernels=overrides))
+    params = jax.eval_shape(model.init, jax.random.key(0), images, anchor)["params"]
+    loss = lambda p, x: sum(jnp.sum(v) for v in model.apply({"params": p}, x, jnp.zeros((1,), jnp.int32)).values())
+    # The forward (the fused residual units run only there) and the gradient.
+    text = "".join(jax.jit(f).lower(params, images).as_text() for f in (loss, jax.grad(loss)))
+    assert {t for t in targets if f"@{t}(" in text or f'"{t}"' in text} == called, (overrides, text.count("msjax"))
+
+
+def test_model_config_cpu_kernels_are_checked():
+  from msjax import models
+  with pytest.raises(ValueError, match=r"model config cpu_kernels: unknown keys \['winogard'\]"):
+    models.build_model(models.tiny_config(cpu_kernels={"winogard": False}))
+  with pytest.raises(ValueError, match="KernelOptions band_bytes .* expected a positive integer, got 0"):
+    models.build_model(models.tiny_config(cpu_kernels={"band_bytes": 0}))
