@@ -130,15 +130,7 @@ def test_tests_and_benchmarks_flip_no_module_setting(path):
   assert flips == [], f"{path.relative_to(ROOT)} sets module settings {flips}: pass KernelOptions or config"
 
 
-# Known and not yet removed: layers.resample_axis's gather gradient (a
-# custom VJP, shared with the CPU form). Strict: when it goes, this must too.
-_KNOWN = {"msjax/models/layers.py": "resample_axis keeps a custom VJP for its gradient by gathers"}
-
-
-@pytest.mark.parametrize("path", [
-    pytest.param(path, marks=pytest.mark.xfail(strict=True, reason=_KNOWN[str(path.relative_to(ROOT))]))
-    if str(path.relative_to(ROOT)) in _KNOWN else path for path in _sources("msjax/models")],
-    ids=lambda p: str(p.relative_to(ROOT)))
+@pytest.mark.parametrize("path", _sources("msjax/models"), ids=lambda p: str(p.relative_to(ROOT)))
 def test_the_reference_model_has_no_custom_gradients_or_platform_code(path):
   text = path.read_text()
   for word in ("custom_vjp", "custom_jvp", "platform_dependent"):
