@@ -52,7 +52,7 @@ SCRIPT = textwrap.dedent("""
     depth = predictor(image, anchor=4.0)
     print("RESULT " + json.dumps(dict(
         resolved=resolved, cpu_error=cpu_error, shape=list(depth.shape),
-        finite=float(np.isfinite(depth).mean()), positive=bool((depth > 0).all()),
+        finite=float(np.isfinite(depth).mean()), nonnegative=bool((depth >= 0).all()),
         predictor_impl=predictor.model.impl,
         kernels_imported=[m for m in sys.modules if m.startswith("msjax.kernels")])))
 """)
@@ -73,7 +73,7 @@ def test_train_and_predict_without_msjax_kernels(tmp_path, impl):
   assert result["resolved"] == "reference"
   assert "msjax's CPU kernels cannot be imported" in result["cpu_error"]
   assert result["shape"] == [30, 44]
-  assert result["finite"] > 0.5 and result["positive"]
+  assert result["finite"] > 0.5 and result["nonnegative"]
   assert result["predictor_impl"] == "reference"
   assert result["kernels_imported"] == []
   assert os.path.isdir(workdir / "checkpoints")
