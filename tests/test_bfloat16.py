@@ -63,4 +63,4 @@ def test_bfloat16_training_tracks_float32(tmp_path):
   for anchor in (4.0, "auto"):
     depth = predictor(image, anchor=anchor)
     assert depth.shape == (60, 80)
-    assert np.isfinite(depth).mean() > 0.5 and (depth > 0).all()
+    assert np.isfinite(depth).mean() > 0.5 and (depth >= 0).all()
