@@ -3,12 +3,18 @@
 `train(config, workdir)` runs `config.total_steps` steps (counting those of a
 checkpoint it resumes from). A workdir that holds a checkpoint is resumed
 exactly: params, optimizer state, step, RNG and the data iterator's position.
-The step's metrics are read one step late, so the host never waits for the
-device except at log, validation and checkpoint steps.
+If the latest step fails its integrity check (msjax/checkpoint.py), the run
+warns and resumes from the newest intact one; the failed steps are moved to
+WORKDIR/checkpoints_corrupt, not deleted. metrics.jsonl keeps each step once:
+rows of steps that run again after a resume are dropped. One job per workdir
+(faults.WorkdirLock, taken by process 0). The step's metrics are read one
+step late, so the host never waits for the device except at log, validation
+and checkpoint steps.
 """
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import jax
@@ -68,15 +74,29 @@ def _initial_state(config, workdir, checkpoints, data_iterator, model, optimizer
   initialized first) and moves the data iterator to the saved position.
   """
   model_config = config.model
-  start = checkpoints.latest_step()
-  if start is not None:
-    _check_resume_config(config, checkpoints.saved_config(start), workdir)
+  corrupt = []
+  for start in sorted(checkpoints.all_steps(), reverse=True):
     abstract, shardings = abstract_train_state(model, model_config, optimizer, mesh, **init_args)
-    restored = checkpoints.restore(start, params=abstract.params, opt_state=abstract.opt_state,
-                                   progress=abstract.progress(), data_iterator=data_iterator)
+    try:
+      saved = checkpoints.saved_config(start)
+      _check_resume_config(config, saved, workdir)
+      restored = checkpoints.restore(start, params=abstract.params, opt_state=abstract.opt_state,
+                                     progress=abstract.progress(), data_iterator=data_iterator)
+    except checkpoint.CorruptCheckpoint as error:
+      logging.warning("cannot resume from step %d: %s", start, error)
+      corrupt.append(start)
+      continue
+    if corrupt:
+      moved_to = checkpoints.set_aside(corrupt)
+      logging.warning("resuming from step %d, the newest intact checkpoint; corrupt steps %s moved to %s",
+                      start, corrupt, moved_to)
     state = abstract.replace(params=restored["params"], opt_state=restored["opt_state"])
     logging.info("resumed %s at step %d", workdir, start)
     return state.replace_progress(restored["progress"]), shardings, start
+  if corrupt:
+    raise checkpoint.CorruptCheckpoint(
+        f"{checkpoints.directory}: no intact checkpoint to resume from (steps {corrupt} failed their check, "
+        "see the warnings above); move that directory away to start the run afresh")
   state, shardings = create_train_state(model, model_config, optimizer, mesh, **init_args)
   if config.get("init_from"):
     subtrees = config.get("init_params")
@@ -85,8 +105,53 @@ def _initial_state(config, workdir, checkpoints, data_iterator, model, optimizer
   return state, shardings, 0
 
 
+def _optimizer_config(config, total: int):
+  """config.optimizer, with a warmup longer than the run clamped to a tenth of it
+  (a short smoke run of a long config should just run; the log says so)."""
+  optimizer_config = config.optimizer
+  warmup = int(optimizer_config.get("warmup_steps", 0))
+  if warmup < total:
+    return optimizer_config
+  clamped = total // 10
+  logging.warning("optimizer.warmup_steps=%d is not shorter than total_steps=%d: warmup clamped to %d steps "
+                  "for this run (set --config.optimizer.warmup_steps to choose)", warmup, total, clamped)
+  optimizer_config = optimizer_config.copy_and_resolve_references()
+  with optimizer_config.unlocked():
+    optimizer_config.warmup_steps = clamped
+  return optimizer_config
+
+
 def train(config, workdir: str) -> dict:
-  """Trains; returns dict(step=last step, stopped_by='total_steps' | 'stop_at_step' | signal name)."""
+  """Trains; returns dict(step=last step, stopped_by='total_steps' | 'stop_at_step' | signal name).
+
+  Raises faults.WorkdirBusy at once when another job holds the workdir.
+  """
+  with _workdir_lock(workdir):
+    return _train(config, workdir)
+
+
+@contextlib.contextmanager
+def _workdir_lock(workdir: str):
+  """The workdir's lock, taken by process 0 only; every process learns whether it got it."""
+  lock = faults.WorkdirLock(workdir) if parallel.is_main_process() else contextlib.nullcontext()
+  error = None
+  try:
+    lock.__enter__()
+  except faults.WorkdirBusy as e:
+    error = e
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils
+    if np.any(multihost_utils.process_allgather(np.int32(error is not None))) and error is None:
+      error = faults.WorkdirBusy(f"{workdir} is in use by another training job (see process 0's log)")
+  if error is not None:
+    raise error
+  try:
+    yield
+  finally:
+    lock.__exit__(None, None, None)
+
+
+def _train(config, workdir: str) -> dict:
   mesh_config = config.get("mesh") or {}
   mesh = parallel.make_mesh(mesh_config.get("data", -1), mesh_config.get("fsdp", 1))
   parallel.check_batch_size(config.batch_size, mesh)
@@ -95,7 +160,7 @@ def train(config, workdir: str) -> dict:
   model = build_model(model_config)
   loss_config = config.get("loss") or {}
   total = int(config.total_steps)
-  optimizer, schedules = make_optimizer(config.optimizer, total)
+  optimizer, schedules = make_optimizer(_optimizer_config(config, total), total)
   accumulate = max(int(config.optimizer.get("accumulate_steps", 1)), 1)
   init_args = dict(seed=int(config.seed), image_size=transforms.crop_shape(config.data.crop_size),
                    min_size_to_shard=int(mesh_config.get("min_size_to_shard", 0)))
@@ -117,7 +182,7 @@ def train(config, workdir: str) -> dict:
   log_every = max(int(config.get("log_every", 50)), 1)
   checkpoint_every = int(config.get("checkpoint_every", 1000))
   bad_limit = int(config.get("max_consecutive_bad_steps", 20))
-  writer = MetricsWriter(workdir, enabled=main)
+  writer = MetricsWriter(workdir, enabled=main, start_step=start)
   bar = ProgressBar(start, total, enabled=main)
   window = _LogWindow()
 

@@ -16,9 +16,15 @@ METRICS_FILE = "metrics.jsonl"
 
 
 class MetricsWriter:
-  """Appends one JSON object per call to metrics.jsonl (and TensorBoard scalars)."""
+  """Appends one JSON object per call to metrics.jsonl (and TensorBoard scalars).
 
-  def __init__(self, workdir: str, enabled: bool = True):
+  `start_step`: the step the run starts from (a resumed checkpoint's, 0 for a
+  fresh run). Rows past it were written by a job that stopped before its next
+  checkpoint; those steps run again, so their old rows are dropped first and
+  each step appears once.
+  """
+
+  def __init__(self, workdir: str, enabled: bool = True, start_step: int | None = None):
     self.enabled = enabled
     self.path = os.path.join(workdir, METRICS_FILE)
     self._file = None
@@ -26,6 +32,8 @@ class MetricsWriter:
     if not enabled:
       return
     os.makedirs(workdir, exist_ok=True)
+    if start_step is not None and os.path.exists(self.path):
+      drop_rows_after(self.path, int(start_step))
     self._file = open(self.path, "a", encoding="utf-8")
     try:
       import tensorboardX
@@ -56,6 +64,26 @@ def _plain(value):
   if isinstance(value, (bool, int, str)) or value is None:
     return value
   return float(value)
+
+
+def drop_rows_after(path: str, step: int) -> int:
+  """Rewrites a metrics.jsonl without its rows past `step` (and any half-written
+  line of a killed job), atomically; returns how many rows were dropped."""
+  with open(path, encoding="utf-8") as f:
+    lines = [line for line in f if line.strip()]
+  kept = []
+  for line in lines:
+    try:
+      record = json.loads(line)
+    except json.JSONDecodeError:
+      continue
+    if isinstance(record, dict) and int(record.get("step", 0)) <= step:
+      kept.append(line if line.endswith("\n") else line + "\n")
+  if len(kept) != len(lines):
+    with open(path + ".tmp", "w", encoding="utf-8") as f:
+      f.writelines(kept)
+    os.replace(path + ".tmp", path)
+  return len(lines) - len(kept)
 
 
 def read_metrics(workdir: str) -> list[dict]:
