@@ -148,3 +148,56 @@ def test_truncated_round_trip_and_targets():
   sky = rep.encode_targets_truncated(np.array([np.inf, np.nan], np.float32), anchor)
   assert [float(x[0]) for x in sky] == [1.0, 0.0, 0.0]
   assert [float(x[1]) for x in sky] == [0.0, 0.0, 0.0]
+
+
+def np_fuse_auto(d_sn, m, d_tf_largest, anchors):
+  """The `auto` rule pixel by pixel: the smallest anchor whose mask says near, else the largest's far."""
+  out = np.empty(d_tf_largest.shape)
+  largest = max(anchors)
+  for i in np.ndindex(out.shape):
+    near = [a for j, a in enumerate(anchors) if m[(j, *i)] > 0.5]
+    if near:
+      j = anchors.index(min(near))
+      out[i] = anchors[j] * float(d_sn[(j, *i)])
+    else:
+      out[i] = np_decode_far(d_tf_largest[i], largest)
+  return out
+
+
+def test_fuse_auto_matches_numpy():
+  rng = np.random.default_rng(7)
+  anchors = [10.0, 2.0, 120.0, 40.0]  # unsorted on purpose: the rule goes by depth, not by index
+  shape = (len(anchors), 3, 8, 9)
+  d_sn = rng.uniform(0, 1, shape).astype(np.float32)
+  m = rng.uniform(0, 1, shape).astype(np.float32)
+  m[:, 0, 0, :3] = [[0.2, 0.0, 0.5], [0.1, 0.3, 0.5], [0.4, 0.0, 0.5], [0.49, 0.0, 0.5]]  # none near
+  m[:, 0, 1, 0] = [0.9, 0.9, 0.9, 0.9]  # every anchor says near: the 2 m one wins
+  d_tf = rng.uniform(0, 1, shape[1:]).astype(np.float32)
+  d_tf[0, 0, :2] = [0.0, EPS / 2]       # infinitely far where no anchor says near
+  got = np.asarray(rep.fuse_auto(d_sn, m, d_tf, anchors, K, EPS))
+  want = np_fuse_auto(d_sn, m, d_tf, anchors)
+  np.testing.assert_array_equal(np.isinf(got), np.isinf(want))
+  np.testing.assert_allclose(got, want, rtol=1e-6)
+  assert np.isinf(got[0, 0, :2]).all() and got[0, 0, 2] > 120.0  # m == 0.5 is not near
+  assert got[0, 1, 0] == pytest.approx(2.0 * d_sn[1, 0, 1, 0])
+  # Under jit, and the same on NumPy arrays (xp=np) as on jax arrays.
+  np.testing.assert_allclose(np.asarray(jax.jit(lambda *x: rep.fuse_auto(*x, anchors))(d_sn, m, d_tf)), want,
+                             rtol=1e-6)
+  np.testing.assert_allclose(rep.fuse_auto(d_sn, m, d_tf, anchors, xp=np), want, rtol=1e-6)
+  with pytest.raises(ValueError, match="4 anchors, but d_sn \\(3, 3, 8, 9\\)"):
+    rep.fuse_auto(d_sn[:3], m[:3], d_tf, anchors)
+
+
+def test_fuse_auto_with_true_masks_recovers_depth():
+  """With each anchor's true targets, `auto` gives the depth back through the smallest covering anchor."""
+  rng = np.random.default_rng(8)
+  anchors = (2.0, 10.0, 80.0)
+  d = rng.uniform(0.1, 150.0, (6, 7)).astype(np.float32)
+  d[0, :2] = [np.inf, 1.5]
+  targets = [rep.encode_targets(d, a) for a in anchors]
+  d_sn = np.stack([np.asarray(t[0]) for t in targets])
+  m = np.stack([np.asarray(t[2]) for t in targets])
+  got = np.asarray(rep.fuse_auto(d_sn, m, targets[-1][1], anchors))
+  finite = np.isfinite(d)
+  np.testing.assert_allclose(got[finite], d[finite], rtol=1e-5)
+  assert np.isinf(got[0, 0])

@@ -1,6 +1,7 @@
 """The PyTorch models of msjax/convert/torch_model.py against msjax and transformers.
 
-- The torch decoding and fusion equal msjax.representation.
+- The torch model's decoding and fusion are msjax.representation's functions
+  run on tensors (`xp=torch`); they equal the jnp ones and need no jax.
 - An msjax Metric-Solver exported with `export_torch` gives the same near,
   mask logit and far outputs and the same fused depth for every anchor of the
   pool, at 518x518 and at 364x518 (position-embedding interpolation), for vits
@@ -74,7 +75,8 @@ def assert_same_depth(a, b, keep=None):
 
 # Decoding and fusion.
 
-def test_fusion_equals_representation():
+def test_fusion_on_tensors_equals_jax():
+  """The torch model runs representation's functions with xp=torch: they equal the jnp ones."""
   rng = np.random.default_rng(0)
   n = 4000
   d_sn = rng.uniform(0, 1, n).astype(np.float32)
@@ -88,16 +90,50 @@ def test_fusion_equals_representation():
   t = [torch.from_numpy(x) for x in (d_sn, d_tf, prob, anchor)]
   for hard in (False, True):
     want = np.asarray(rep.fuse(d_sn, d_tf, prob, anchor, k, eps, hard=hard))
-    got = torch_model.fuse(*t, k, eps, hard=hard).numpy()
+    got = rep.fuse(*t, k, eps, hard=hard, xp=torch)
+    assert isinstance(got, torch.Tensor) and got.dtype == torch.float32
+    got = got.numpy()
     np.testing.assert_array_equal(np.isinf(got), np.isinf(want))
     # 1e-6 holds in most runs; twice, after test_demo's training in the same
-    # process, a third of the elements differed by up to 8.6e-5 relative (cause
-    # not found yet, see the session note).
+    # process, a third of the elements differed by up to 8.6e-5 relative.
     np.testing.assert_allclose(got, want, rtol=2e-4)
-  np.testing.assert_allclose(torch_model.decode_far(t[1], t[3], k, eps).numpy(),
+  np.testing.assert_allclose(rep.decode_far(t[1], t[3], k, eps, xp=torch).numpy(),
                              np.asarray(rep.decode_far(d_tf, anchor, k, eps)), rtol=1e-6)
-  np.testing.assert_allclose(torch_model.fuse_truncated(t[0], t[1], t[3], k, eps).numpy(),
+  np.testing.assert_allclose(rep.fuse_truncated(t[0], t[1], t[3], k, eps, xp=torch).numpy(),
                              np.asarray(rep.fuse_truncated(d_sn, d_tf, anchor, k, eps)), rtol=1e-6)
+
+
+def test_fuse_auto_on_tensors_equals_jax():
+  rng = np.random.default_rng(2)
+  anchors = (10.0, 2.0, 80.0, 40.0)
+  near = rng.uniform(0, 1, (len(anchors), 3, 9, 11)).astype(np.float32)
+  prob = rng.uniform(0, 1, near.shape).astype(np.float32)
+  prob[:, 0, 0, :4] = [0.5, 0.2, 0.0, 0.49]  # no anchor says near (0.5 is not near)
+  far = rng.uniform(0, 1, near.shape[1:]).astype(np.float32)
+  far[0, 0, :2] = [0.0, 1e-7]  # infinitely far
+  want = np.asarray(rep.fuse_auto(near, prob, far, anchors))
+  got = rep.fuse_auto(*map(torch.from_numpy, (near, prob, far)), anchors, xp=torch).numpy()
+  np.testing.assert_array_equal(np.isinf(got), np.isinf(want))
+  np.testing.assert_allclose(got, want, rtol=1e-6)
+  assert np.isinf(got[0, 0, :2]).all() and (got[0, 0, :4] > 80.0).all()
+
+
+def test_torch_model_fuses_without_jax():
+  """The PyTorch side needs no jax: representation imports it only for its default namespace."""
+  code = """
+import sys
+sys.modules["jax"] = None  # any import of jax now fails
+import torch
+from msjax.convert import torch_model
+near = torch.rand(1, 3, 4, 5)
+depth = torch_model.fuse_auto(near, torch.randn(1, 3, 4, 5), torch.rand(1, 4, 5), (2.0, 10.0, 80.0), 0.025, 1e-6)
+assert depth.shape == (1, 4, 5), depth.shape
+print("ok")
+"""
+  import subprocess
+  import sys
+  done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+  assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-2000:]
 
 
 def test_fuse_auto_is_the_per_pixel_rule():

@@ -7,7 +7,8 @@ Loads what `msjax convert --to torch` writes (`model.safetensors` and
   depth = model.predict(image_rgb_uint8, anchor="auto")   # float32 [H, W] metres, inf = sky
 
 `predict` is msjax.inference.Predictor in PyTorch: the same preprocessing,
-resizing, fusion (hard by default), `auto` rule and flip TTA.
+resizing, fusion (hard by default), `auto` rule and flip TTA. The decoding and
+fusion are msjax/representation.py's functions run on tensors (docs/METHOD.md).
 
 Needs torch, numpy, opencv and safetensors, never jax. Parameter names are
 Depth Anything V2's (`pretrained.*` DINOv2 with fused qkv, `depth_head.*`), so
@@ -42,53 +43,21 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from msjax import representation
 from msjax.convert.torch_layers import DINOv2, DPTHead
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
-# The sliding-anchor decoding (msjax/representation.py, in torch).
-
-def decode_near(d_sn, anchor):
-  return anchor * d_sn
-
-
-def far_offset(d_tf, k: float, eps: float):
-  offset = -torch.log(d_tf.clamp(eps, 1.0)) / k
-  return torch.where(d_tf < eps, torch.full_like(offset, math.inf), offset)
-
-
-def decode_far(d_tf, anchor, k: float, eps: float):
-  return anchor + far_offset(d_tf, k, eps)
-
-
-def fuse(d_sn, d_tf, mask_prob, anchor, k: float, eps: float, hard: bool = False):
-  """m * near + (1 - m) * far (inf where far is and m < 1), or near where m > 0.5 (hard)."""
-  near, far = decode_near(d_sn, anchor), decode_far(d_tf, anchor, k, eps)
-  if hard:
-    return torch.where(mask_prob > 0.5, near, far)
-  far = torch.where(mask_prob >= 1.0, torch.zeros_like(far), far)
-  return mask_prob * near + (1.0 - mask_prob) * far
-
-
-def fuse_truncated(d_sn, d_tf, anchor, k: float, eps: float):
-  """The `no_mask` ablation: a * d_sn + (-ln d_tf) / k."""
-  return decode_near(d_sn, anchor) + far_offset(d_tf, k, eps)
-
+# The sliding-anchor decoding and fusion are msjax/representation.py's own
+# functions, run on tensors (`xp=torch`): one definition for both frameworks.
 
 def fuse_auto(near, mask_logit, far, anchors, k: float, eps: float):
-  """Per pixel: the near depth of the smallest anchor whose mask says near, else the far
-  depth of the largest anchor. `near`, `mask_logit`: [B, A, H, W] for `anchors`; `far`:
-  [B, H, W], the largest anchor's (the only far output the rule reads)."""
-  order = sorted(range(len(anchors)), key=lambda i: anchors[i])
-  near, mask_logit = near[:, order], mask_logit[:, order]
-  anchors = torch.tensor([anchors[i] for i in order], dtype=near.dtype, device=near.device)
-  says_near = torch.sigmoid(mask_logit) > 0.5
-  first = says_near.to(torch.uint8).argmax(dim=1, keepdim=True)  # [B, 1, H, W], 0 where none does
-  near_depth = decode_near(near, anchors[:, None, None]).gather(1, first)[:, 0]
-  far_depth = decode_far(far, anchors[-1], k, eps)
-  return torch.where(says_near.any(dim=1), near_depth, far_depth)
+  """`representation.fuse_auto` on the layout of `auto_heads`: `near`, `mask_logit`
+  [B, A, H, W] for `anchors`; `far` [B, H, W], the largest anchor's -> [B, H, W] metres."""
+  return representation.fuse_auto(near.movedim(1, 0), torch.sigmoid(mask_logit).movedim(1, 0), far,
+                                  anchors, k, eps, xp=torch)
 
 
 # Preprocessing, as msjax.inference (Depth Anything V2's `image2tensor` in float32).
@@ -286,9 +255,9 @@ class MetricSolverTorch(_DepthModel):
   def depth(self, outputs, anchor: float, hard_fusion: bool = True):
     """Metres from one anchor's outputs (dict of [B, H, W]); inf where infinitely far."""
     if self.truncated:
-      return fuse_truncated(outputs["near"], outputs["far"], anchor, self.k, self.eps)
-    return fuse(outputs["near"], outputs["far"], torch.sigmoid(outputs["mask_logit"]), anchor,
-                self.k, self.eps, hard=hard_fusion)
+      return representation.fuse_truncated(outputs["near"], outputs["far"], anchor, self.k, self.eps, xp=torch)
+    return representation.fuse(outputs["near"], outputs["far"], torch.sigmoid(outputs["mask_logit"]), anchor,
+                               self.k, self.eps, hard=hard_fusion, xp=torch)
 
   @torch.no_grad()
   def predict(self, image, anchor=None, hard_fusion: bool = True, flip_tta: bool = False):
