@@ -14,12 +14,24 @@ network's outputs are resized back to the image's size (bilinear,
 align_corners=True, as DAv2 resizes its depth) and only then turned into
 metres, so sky stays a crisp `inf` and never blurs into its neighbours.
 
-Fusion (DESIGN.md section 1): the paper calls the near mask m_sn a binary
+Large images: the resize and the fusion run band by band of output rows
+(`resize_band_bytes` of resized maps at a time, `auto`'s 2A+1 maps
+included), so the one full-resolution array is the depth itself; a
+10000x10000 image costs its depth map, not one map per anchor and output.
+Fusing first at the network's resolution and resizing the depth once would
+also bound memory, but would blur the near/far switch and the sky edge
+across the resize; bands keep the result exactly the same as resizing
+everything at once. The network input is capped at `max_network_pixels`
+(an extreme aspect ratio at `input_size` 518 can ask for a 518x111000
+input): a larger one is a ValueError naming the image and the sizes.
+
+Fusion (docs/METHOD.md): the paper calls the near mask m_sn a binary
 mask, so both the fixed-anchor and the `auto` paths fuse hard by default
 (near where sigmoid(mask_logit) > 0.5, else far); `hard_fusion=False` gives the
-soft `m * near + (1 - m) * far`. `auto`: each pixel takes the near depth of
-the smallest anchor whose mask says near; pixels that no anchor calls near
-take the far depth of the largest anchor. A checkpoint of the `no_mask`
+soft `m * near + (1 - m) * far` for a fixed anchor. `auto` is
+`representation.fuse_auto`: each pixel takes the near depth of the smallest
+anchor whose mask says near; pixels that no anchor calls near take the far
+depth of the largest anchor. A checkpoint of the `no_mask`
 ablation (model config `truncated=True`) fuses by `fuse_truncated`.
 
 Flip TTA: the mean, in metres, of the prediction and the un-flipped prediction
@@ -50,6 +62,9 @@ from msjax.models import layers
 PATCH = 14
 DEFAULT_INPUT_SIZE = 518
 DEFAULT_BATCH_SIZE = 8
+# About 21k patch tokens: four times the pixels of a 1036x1036 input.
+DEFAULT_MAX_NETWORK_PIXELS = 2048 * 2048
+DEFAULT_RESIZE_BAND_BYTES = 64 << 20
 AUTO = "auto"
 
 
@@ -75,8 +90,13 @@ def preprocess(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
   DAv2 resizes in float64; float32 differs by < 4e-5 of the [0, 1] range, and
   msjax's PyTorch export (`convert/torch_model.py`) resizes the same way.
   """
-  x = image.astype(np.float32) / 255.0
+  x = image.astype(np.float32)
+  x /= 255.0  # in place: one float copy of a large image, not two
   return cv2.resize(x, (size[1], size[0]), interpolation=cv2.INTER_CUBIC)
+
+
+def _megapixels(pixels: int) -> str:
+  return f"{pixels / 1e6:.1f} Mpx"
 
 
 def _check_image(image: Any, index: int) -> np.ndarray:
@@ -93,6 +113,46 @@ def _resize_maps(maps, size):
   return layers.resize_bilinear(maps, size, align_corners=True)
 
 
+def _linear_taps(in_size: int, out_size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """(i0, i1, t) [out] of torch's align_corners=True linear interpolation (float32 coordinates)."""
+  scale = np.float32((in_size - 1) / (out_size - 1)) if out_size > 1 else np.float32(0)
+  src = scale * np.arange(out_size, dtype=np.float32)
+  i0 = np.minimum(np.floor(src).astype(np.int32), in_size - 1)
+  return i0, np.minimum(i0 + 1, in_size - 1), (src - i0).astype(np.float32)
+
+
+def _lerp(x, axis: int, i0, i1, t):
+  shape = [1] * x.ndim
+  shape[axis] = -1
+  t = jnp.reshape(t, shape)
+  return jnp.take(x, i0, axis=axis) * (1 - t) + jnp.take(x, i1, axis=axis) * t
+
+
+def _by_row_bands(band_fn, in_size: tuple[int, int], out_size: tuple[int, int], band_rows: int):
+  """`band_fn(resize)` over bands of `band_rows` output rows, stitched: [B, *out_size].
+
+  `resize` maps [B, h, w, C] to those rows of the [B, *out_size, C] resize,
+  rows then columns as `_resize_maps` computes them (the same values).
+  """
+  (in_h, in_w), (out_h, out_w) = in_size, out_size
+  if band_rows >= out_h:
+    return band_fn(lambda maps: _resize_maps(maps, out_size))
+  bands = -(-out_h // band_rows)
+  rows = [np.pad(a, (0, bands * band_rows - out_h), mode="edge") for a in _linear_taps(in_h, out_h)]
+  rows = [jnp.asarray(a) for a in rows]
+  cols = [jnp.asarray(a) for a in _linear_taps(in_w, out_w)]
+
+  def band(b, depth):
+    taps = [jax.lax.dynamic_slice_in_dim(a, b * band_rows, band_rows) for a in rows]
+    part = band_fn(lambda maps: _lerp(_lerp(maps, 1, *taps), 2, *cols))
+    return jax.lax.dynamic_update_slice_in_dim(depth, part.astype(depth.dtype), b * band_rows, axis=1)
+
+  first = jax.eval_shape(lambda: band_fn(
+      lambda maps: jnp.zeros((maps.shape[0], band_rows, out_w, maps.shape[3]), maps.dtype)))
+  depth = jnp.zeros((first.shape[0], bands * band_rows, out_w), first.dtype)
+  return jax.lax.fori_loop(0, bands, band, depth)[:, :out_h]
+
+
 class _DepthFunction:
   """The jitted math from a batch of resized images to metres; holds no parameters,
   so predictors of the same model config share one compilation cache."""
@@ -105,12 +165,18 @@ class _DepthFunction:
     # of 14), the cheap resize and fusion once per image size.
     options = xla_options.compiler_options()
     self.network = jax.jit(self._network, static_argnames=("mode", "flip"), compiler_options=options)
-    self.depth = jax.jit(self._depth, static_argnames=("out_size", "mode", "flip"), compiler_options=options)
+    self.depth = jax.jit(self._depth, static_argnames=("out_size", "mode", "flip", "band_rows"),
+                         compiler_options=options)
 
-  def __call__(self, params, x, anchor_idx, *, out_size: tuple[int, int], mode: str, flip: bool):
+  def __call__(self, params, x, anchor_idx, *, out_size: tuple[int, int], mode: str, flip: bool,
+               band_bytes: int = DEFAULT_RESIZE_BAND_BYTES):
     """x float32 [B, h, w, 3] in [0, 1], anchor_idx int32 [B or 2B] -> depth float32 [B, *out_size]."""
     out = self.network(params, x, anchor_idx, mode=mode, flip=flip)
-    return self.depth(out, anchor_idx, out_size=out_size, mode=mode, flip=flip)
+    channels = {"one_head": 1, AUTO: 2 * len(self.anchors) + 1}.get(mode, 3)
+    row_bytes = x.shape[0] * (2 if flip else 1) * channels * out_size[1] * 4
+    band_rows = max(1, int(band_bytes) // row_bytes)
+    return self.depth(out, anchor_idx, out_size=out_size, mode=mode, flip=flip,
+                      band_rows=min(band_rows, out_size[0]))
 
   def _network(self, params, x, anchor_idx, *, mode: str, flip: bool):
     """The model's outputs at the network's resolution, the mirrored images after the others."""
@@ -124,21 +190,25 @@ class _DepthFunction:
       return self.model.apply(variables, x, method="auto_heads")
     return self.model.apply(variables, x, anchor_idx)
 
-  def _depth(self, out, anchor_idx, *, out_size: tuple[int, int], mode: str, flip: bool):
-    if mode == "one_head":
-      depth = _resize_maps(out["depth"][..., None], out_size)[..., 0]
-    elif mode == AUTO:
-      depth = self._auto_depth(out, out_size)
-    else:
-      depth = self._anchor_depth(out, anchor_idx, out_size)
-    if flip:
-      n = depth.shape[0] // 2
-      depth = 0.5 * (depth[:n] + depth[n:, :, ::-1])
-    return depth
+  def _depth(self, out, anchor_idx, *, out_size: tuple[int, int], mode: str, flip: bool, band_rows: int):
+    def band_depth(resize):
+      if mode == "one_head":
+        depth = resize(out["depth"][..., None])[..., 0]
+      elif mode == AUTO:
+        depth = self._auto_depth(out, resize)
+      else:
+        depth = self._anchor_depth(out, anchor_idx, resize)
+      if flip:
+        n = depth.shape[0] // 2
+        depth = 0.5 * (depth[:n] + depth[n:, :, ::-1])
+      return depth
 
-  def _anchor_depth(self, out, anchor_idx, out_size):
-    """One anchor per example: maps [B, h, w] -> depth [B, *out_size]."""
-    maps = _resize_maps(jnp.stack([out["near"], out["mask_logit"], out["far"]], -1), out_size)
+    in_size = (out["depth"] if mode == "one_head" else out["far"]).shape[-2:]
+    return _by_row_bands(band_depth, in_size, out_size, band_rows)
+
+  def _anchor_depth(self, out, anchor_idx, resize):
+    """One anchor per example: maps [B, h, w] -> depth [B, rows, W] (`resize`: a band's resize)."""
+    maps = resize(jnp.stack([out["near"], out["mask_logit"], out["far"]], -1))
     near, logit, far = maps[..., 0], maps[..., 1], maps[..., 2]
     anchor = jnp.asarray(self.anchors, jnp.float32)[anchor_idx][:, None, None]
     if self.truncated:
@@ -146,22 +216,16 @@ class _DepthFunction:
     return representation.fuse(near, far, jax.nn.sigmoid(logit), anchor, self.k, self.eps,
                                hard=self.hard_fusion)
 
-  def _auto_depth(self, out, out_size):
+  def _auto_depth(self, out, resize):
     """Every anchor: near, mask_logit [B, A, h, w] and the largest anchor's far
-    [B, h, w] -> depth [B, *out_size] by the per-pixel rule."""
-    order = np.argsort(self.anchors, kind="stable")
-    anchors = jnp.asarray(np.asarray(self.anchors, np.float32)[order])
+    [B, h, w] -> depth [B, rows, W] by the per-pixel rule (`resize`: a band's resize)."""
     b, a, h, w = out["near"].shape
-    stacked = jnp.stack([out[key][:, order] for key in ("near", "mask_logit")], -1)
+    stacked = jnp.stack([out["near"], out["mask_logit"]], -1)
     stacked = stacked.transpose(0, 2, 3, 1, 4).reshape(b, h, w, a * 2)
-    maps = _resize_maps(jnp.concatenate([stacked, out["far"][..., None]], -1), out_size)
-    per_anchor = maps[..., :-1].reshape(b, *out_size, a, 2)
-    near_m = per_anchor[..., 0] * anchors                      # [B, H, W, A] metres
-    is_near = jax.nn.sigmoid(per_anchor[..., 1]) > 0.5
-    first = jnp.argmax(is_near, axis=-1)                       # the smallest near anchor
-    chosen = jnp.take_along_axis(near_m, first[..., None], axis=-1)[..., 0]
-    far = representation.decode_far(maps[..., -1], anchors[-1], self.k, self.eps)
-    return jnp.where(is_near.any(axis=-1), chosen, far)
+    maps = resize(jnp.concatenate([stacked, out["far"][..., None]], -1))
+    per_anchor = jnp.moveaxis(maps[..., :-1].reshape(*maps.shape[:3], a, 2), 3, 0)  # [A, B, H, W, 2]
+    return representation.fuse_auto(per_anchor[..., 0], jax.nn.sigmoid(per_anchor[..., 1]), maps[..., -1],
+                                    self.anchors, self.k, self.eps)
 
 
 # One _DepthFunction per (model config, fusion): a second Predictor of the same
@@ -183,11 +247,16 @@ class Predictor:
       model, which has no mask to choose by.
     hard_fusion: threshold the near mask at 0.5 (the paper's binary mask).
     batch_size: most images per forward pass when given a list.
+    max_network_pixels: the largest network input (h * w) accepted; more is a
+      ValueError naming the image, before any work.
+    resize_band_bytes: most bytes of resized maps held at once (see the
+      module docstring); only the depth itself is whole at full resolution.
   """
 
   def __init__(self, model, params, model_config, *, input_size: int | None = None,
                default_anchor: float | str | None = None, hard_fusion: bool = True,
-               batch_size: int = DEFAULT_BATCH_SIZE):
+               batch_size: int = DEFAULT_BATCH_SIZE, max_network_pixels: int = DEFAULT_MAX_NETWORK_PIXELS,
+               resize_band_bytes: int = DEFAULT_RESIZE_BAND_BYTES):
     config = dict(model_config)
     self.model = model
     # Committed to one device whatever their origin (NumPy, a checkpoint), so that
@@ -198,6 +267,12 @@ class Predictor:
     self.input_size = int(input_size or config.get("input_size") or DEFAULT_INPUT_SIZE)
     if self.input_size % PATCH:
       raise ValueError(f"input_size {self.input_size} is not a multiple of the {PATCH}-pixel patch")
+    self.max_network_pixels = int(max_network_pixels)
+    self.resize_band_bytes = int(resize_band_bytes)
+    if self.input_size ** 2 > self.max_network_pixels:
+      raise ValueError(f"input_size {self.input_size}: a {self.input_size}x{self.input_size} network input "
+                       f"({_megapixels(self.input_size ** 2)}) is more than max_network_pixels "
+                       f"({_megapixels(self.max_network_pixels)}); use a smaller input size")
     self.hard_fusion = bool(hard_fusion)
     self.batch_size = int(batch_size)
     self.k = float(config.get("k", representation.DEFAULT_K))
@@ -251,6 +326,7 @@ class Predictor:
     if anchor is None:
       anchor = self.default_anchor
     if isinstance(anchor, str):
+      anchor = anchor.strip().lower()
       if anchor != AUTO:
         try:
           anchor = float(anchor)
@@ -277,14 +353,22 @@ class Predictor:
     by_size: dict[tuple[int, int], list[int]] = {}
     for i, image in enumerate(batch):
       by_size.setdefault(image.shape[:2], []).append(i)
+    net_sizes = {size: network_size(*size, self.input_size) for size in by_size}
     for size, members in by_size.items():
-      net_size = network_size(*size, self.input_size)
+      pixels = net_sizes[size][0] * net_sizes[size][1]
+      if pixels > self.max_network_pixels:
+        raise ValueError(f"image {members[0]}: {size[0]}x{size[1]} needs a {net_sizes[size][0]}x"
+                         f"{net_sizes[size][1]} network input at input size {self.input_size} "
+                         f"({_megapixels(pixels)}), more than max_network_pixels "
+                         f"({_megapixels(self.max_network_pixels)}): crop it or use a smaller input size")
+    for size, members in by_size.items():
+      net_size = net_sizes[size]
       for start in range(0, len(members), self.batch_size):
         chunk = members[start:start + self.batch_size]
         x = np.stack([preprocess(batch[i], net_size) for i in chunk])
         idx = np.full((len(chunk) * (2 if flip_tta else 1),), max(index, 0), np.int32)
         depth = np.asarray(self._predict(self.params, x, idx, out_size=size, mode=mode,
-                                         flip=bool(flip_tta)))
+                                         flip=bool(flip_tta), band_bytes=self.resize_band_bytes))
         for j, i in enumerate(chunk):
           outputs[i] = depth[j]
     return outputs[0] if single else outputs
