@@ -189,6 +189,8 @@ def multiplicities(module: Module, loop_weighted: bool = True) -> dict[str, floa
       return
     counts[name] += times
     for instruction in module.computations[name]:
+      if instruction.opcode in ("async-update", "async-done"):
+        continue  # the same computation as its async-start: runs once
       for key, callee in _called(instruction):
         factor = 1.0
         if instruction.opcode == "while" and loop_weighted:
@@ -281,8 +283,11 @@ def instruction_flops(module: Module, instruction: Instruction) -> tuple[int, in
   return 0, 0
 
 
-def _is_fusion_body(module: Module) -> set[str]:
-  return {callee for comp in module.computations.values() for i in comp if i.opcode == "fusion"
+def _inner_computations(module: Module) -> set[str]:
+  """Fusion bodies and async-wrapped computations: their ops read and write no memory of
+  their own (the fusion or async-start instruction that calls them does)."""
+  return {callee for comp in module.computations.values() for i in comp
+          if i.opcode == "fusion" or i.opcode.startswith("async-")
           for key, callee in _called(i) if key == "calls"}
 
 
@@ -317,27 +322,31 @@ def collective_bytes(module: Module, instruction: Instruction) -> int:
   return max(operand, result_bytes)
 
 
-def analyse_module(text: str, loop_weighted: bool = True) -> dict:
+def analyse_module(text: str, loop_weighted: bool = True, top: int = 5) -> dict:
   """FLOPs, bytes, collectives, dot dtypes and loops of one device's optimized HLO text.
 
   Returns dict(flops, transcendentals, bytes_accessed, collectives {kind: {count, bytes}},
-  dot_dtypes {'bf16xbf16->f32': count}, sequential_loops [{name, trip_count, op_name}]).
+  dot_dtypes {'bf16xbf16->f32': count}, sequential_loops [{name, trip_count, runs, op_name}],
+  most_bytes_accessed: the `top` ops that read and write the most, loops weighted).
   """
   module = parse_module(text)
   times = multiplicities(module, loop_weighted)
-  fusion_bodies = _is_fusion_body(module)
+  inner = _inner_computations(module)
+  heaviest = []
   flops = transcendentals = bytes_accessed = 0.0
   collectives: dict[str, dict] = {}
   dot_dtypes: Counter = Counter()
   loops = []
   for name, count in times.items():
-    top_level = name not in fusion_bodies
+    top_level = name not in inner
     for instruction in module.computations[name]:
       f, t = instruction_flops(module, instruction)
       flops += f * count
       transcendentals += t * count
       if top_level:
-        bytes_accessed += instruction_bytes(module, instruction) * count
+        moved = instruction_bytes(module, instruction) * count
+        bytes_accessed += moved
+        heaviest.append((moved, instruction))
       kind = collective_kind(instruction.opcode)
       if kind is not None:
         entry = collectives.setdefault(kind, dict(count=0, bytes=0))
@@ -347,11 +356,19 @@ def analyse_module(text: str, loop_weighted: bool = True) -> dict:
         lhs, rhs = (arrays(module.shapes.get(o, ""))[0][0] for o in instruction.operands[:2])
         dot_dtypes[f"{lhs}x{rhs}->{arrays(instruction.shape)[0][0]}"] += int(count)
       if instruction.opcode == "while":
-        op_name = re.search(r'op_name="([^"]*)"', instruction.attrs)
-        loops.append(dict(name=instruction.name, trip_count=trip_count(instruction),
-                          runs=int(count), op_name=op_name.group(1) if op_name else None))
+        loops.append(dict(name=instruction.name, trip_count=trip_count(instruction), runs=int(count),
+                          op_name=_op_name(instruction)))
+  heaviest.sort(key=lambda item: -item[0])
+  by_bytes = [dict(name=i.name, opcode=i.opcode, bytes=int(moved), shape=i.shape.split("{")[0],
+                   op_name=_op_name(i)) for moved, i in heaviest[:top]]
   return dict(flops=int(flops), transcendentals=int(transcendentals), bytes_accessed=int(bytes_accessed),
-              collectives=collectives, dot_dtypes=dict(dot_dtypes), sequential_loops=loops)
+              collectives=collectives, dot_dtypes=dict(dot_dtypes), sequential_loops=loops,
+              most_bytes_accessed=by_bytes)
+
+
+def _op_name(instruction: Instruction) -> str | None:
+  match = re.search(r'op_name="([^"]*)"', instruction.attrs)
+  return match.group(1) if match else None
 
 
 _ALLOCATION = re.compile(r"^allocation (\d+): size (\d+)(.*)$")

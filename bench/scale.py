@@ -401,7 +401,8 @@ def summarize(args, kind, chips, mesh, lowered, compiled, files, wall_s) -> dict
       flops_per_chip=ops["flops"], model_flops_per_chip=model_flops,
       bytes_accessed_per_chip=ops["bytes_accessed"], transcendentals_per_chip=ops["transcendentals"],
       collectives=ops["collectives"], dot_dtypes=ops["dot_dtypes"],
-      largest_buffers=memory["largest_buffers"], sequential_loops=ops["sequential_loops"])
+      largest_buffers=memory["largest_buffers"], sequential_loops=ops["sequential_loops"],
+      most_bytes_accessed=ops["most_bytes_accessed"])
   if compiled:
     result["xla_cost_analysis"] = compiled["cost"]
   if chip is not None:
@@ -412,10 +413,11 @@ def summarize(args, kind, chips, mesh, lowered, compiled, files, wall_s) -> dict
   return result
 
 
-def _row_args(row, timeout, codegen_wait):
+def _row_args(row, index, args):
   topology, mesh, config, batch, program, overrides = row
+  dump = os.path.join(args.dump, f"row{index:02d}") if args.dump else None
   return argparse.Namespace(topology=topology, mesh=mesh, config=config, batch=batch, program=program,
-                            set=list(overrides), dump=None, timeout=timeout, codegen_wait=codegen_wait)
+                            set=list(overrides), dump=dump, timeout=args.timeout, codegen_wait=args.codegen_wait)
 
 
 def main(argv=None) -> int:
@@ -428,7 +430,7 @@ def main(argv=None) -> int:
   parser.add_argument("--program", default="train", choices=PROGRAMS)
   parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                       help="config override, e.g. model.dtype=bfloat16 (repeatable)")
-  parser.add_argument("--dump", help="keep the XLA dump in this folder")
+  parser.add_argument("--dump", help="keep the XLA dump in this folder (--suite: one subfolder a row)")
   parser.add_argument("--timeout", type=float, default=600.0, help="seconds before the compile is given up")
   parser.add_argument("--codegen-wait", type=float, default=30.0,
                       help="seconds to wait for code generation once the dump is complete")
@@ -443,9 +445,9 @@ def main(argv=None) -> int:
   try:
     if args.suite:
       rows = []
-      for row in SUITE:
+      for index, row in enumerate(SUITE):
         try:
-          rows.append(measure(_row_args(row, args.timeout, args.codegen_wait)))
+          rows.append(measure(_row_args(row, index, args)))
         except RuntimeError as error:
           rows.append(dict(row=list(row), error=str(error)))
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)

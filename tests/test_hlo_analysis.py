@@ -162,3 +162,26 @@ def test_shape_bytes():
   assert hlo_analysis.shape_bytes("bf16[4,256]{1,0:T(4,128)(2,1)}") == 2048
   assert hlo_analysis.shape_bytes("(s32[], f32[8,8]{1,0})") == 4 + 256
   assert hlo_analysis.shape_bytes("pred[3]") == 3
+
+
+ASYNC_HLO = textwrap.dedent("""\
+  HloModule jit_g
+
+  %wrapped (p: f32[4,8]) -> f32[16,8] {
+    %p = f32[4,8]{1,0} parameter(0)
+    ROOT %ag = f32[16,8]{1,0} all-gather(%p), dimensions={0}
+  }
+
+  ENTRY %main (x: f32[4,8]) -> f32[16,8] {
+    %x = f32[4,8]{1,0} parameter(0)
+    %start = ((f32[4,8]{1,0}), f32[16,8]{1,0}) async-start(%x), calls=%wrapped
+    ROOT %done = f32[16,8]{1,0} async-done(%start), calls=%wrapped
+  }
+  """)
+
+
+def test_async_collective_counted_once():
+  result = hlo_analysis.analyse_module(ASYNC_HLO)
+  assert result["collectives"] == {"all-gather": dict(count=1, bytes=16 * 8 * 4)}
+  # The async-start reads x and writes its (operand, result) tuple; the wrapped op adds nothing.
+  assert result["bytes_accessed"] == 4 * 8 * 4 + (4 * 8 + 16 * 8) * 4
