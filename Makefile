@@ -1,10 +1,10 @@
-# The README's whole set-up: `make test` and `make demo`.
+# The README's whole set-up: `make test` and `make demo` (`make test-fast` for a quick answer).
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo bench
+.PHONY: test test-fast demo bench
 
 # torch==2.13.0 first: it is the CPU build on this kind of machine; any other
 # spelling of torch pulls a multi-GB CUDA build.
@@ -15,8 +15,14 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e ".[torch,test]"
 	touch $(STAMP)
 
+# Every test (CI's command). pytest exits non-zero, 5, when it collects
+# nothing, so a selection that matches no test fails the target too.
 test: $(STAMP)
 	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -q tests
+
+# All but the `slow` tests (tests/conftest.py): a few minutes on 2 cores.
+test-fast: $(STAMP)
+	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -q -m "not slow" tests
 
 demo: $(STAMP)
 	@if [ -f demo.sh ]; then bash demo.sh; else echo "make demo: the demo is not built yet (see the demo issue)"; exit 1; fi

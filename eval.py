@@ -1,7 +1,7 @@
 """Evaluates a checkpoint on benchmark protocols.
 
-  python eval.py --config configs/eval_nyu.py --checkpoint DIR --workdir OUT
-  python eval.py --config configs/eval_synthetic.py --checkpoint DIR --workdir OUT --anchors sweep
+  python eval.py --config configs/eval.py:benchmark=nyu,data=/my/data --checkpoint DIR --workdir OUT
+  python eval.py --config configs/eval.py:benchmark=synthetic --checkpoint DIR --workdir OUT --anchors sweep
 
 Writes OUT/results.json (per dataset: protocol, mean metrics, image counts)
 and OUT/results.md (the paper's Table 1, and Table 5 with --anchors sweep).
@@ -18,7 +18,7 @@ from ml_collections import config_flags
 
 from msjax.evaluate import runner
 
-_CONFIG = config_flags.DEFINE_config_file("config", None, "evaluation config file (configs/eval_*.py)",
+_CONFIG = config_flags.DEFINE_config_file("config", None, "evaluation config file (configs/eval.py:benchmark=NAME)",
                                           lock_config=True)
 _CHECKPOINT = flags.DEFINE_string("checkpoint", None, "model directory or training workdir")
 _WORKDIR = flags.DEFINE_string("workdir", None, "output directory for results.json and results.md")

@@ -10,25 +10,25 @@ the same data, seed, steps and batch; bench/ablations.py trains all four:
   python train.py --config configs/demo.py:fixed_anchor --workdir runs/ablations/fixed_anchor
 
   full          (default) Metric-Solver: 8 anchors, near head with mask, far head
-  fixed_anchor  a pool of one anchor, 20 m (as configs/ablation_fixed_anchor.py)
+  fixed_anchor  a pool of one anchor, 20 m (as configs/ablation.py:variant=fixed_anchor)
   no_mask       truncated targets, no mask loss, fusion by truncation at the anchor
   one_head      one DPT head, sigmoid * 80 m (Depth Anything V2 metric), SiLog loss
 
-configs/ablation_*.py are the paper's own ablation runs (ViT-L on vKITTI2 and
+configs/ablation.py has the paper's own ablation runs (ViT-L on vKITTI2 and
 Hypersim); these are their toy twins.
 """
 
 import ml_collections
 from ml_collections.config_dict import placeholder
 
-ANCHORS = (2.0, 4.0, 6.0, 10.0, 20.0, 40.0, 80.0, 120.0)
+from msjax.models import ANCHORS, model_config
+
 FIXED_ANCHOR = 20.0
 ONE_HEAD_MAX_DEPTH = 80.0
 VARIANTS = ("full", "fixed_anchor", "no_mask", "one_head")
 ENCODER = dict(width=96, depth=6, heads=3, mlp_ratio=4.0, ffn="mlp", taps=(1, 2, 4, 5))
-# 8 hidden features instead of DAv2's 32 in the heads' last layer: it runs at the
-# full 84 px, and was a fifth of the step's time at 32.
-HEAD = dict(head_features=32, head_out_channels=(24, 48, 96, 96), head_hidden_features=8)
+HEAD = dict(head_features=32, head_out_channels=(24, 48, 96, 96))
+HEAD_HIDDEN_FEATURES = 8
 # Square scenes rendered at the network's input size: training sees whole scenes
 # (flipped and colour-jittered), and the Predictor feeds test scenes as they are.
 CROP = 84
@@ -40,13 +40,16 @@ FOV = (60.0, 60.0)
 
 
 def _model(variant):
-  common = dict(encoder=dict(ENCODER), **HEAD, interpolate_offset=0.1, dtype="float32", remat=False,
-                input_size=CROP)
   if variant == "one_head":
-    return dict(name="one_head", relative=False, max_depth=ONE_HEAD_MAX_DEPTH, **common)
-  anchors = (FIXED_ANCHOR,) if variant == "fixed_anchor" else ANCHORS
-  return dict(name="metric_solver", anchors=anchors, anchor_dim=None, k=0.025, eps=1e-6,
-              truncated=variant == "no_mask", **common)
+    config = model_config("one_head", dict(ENCODER), relative=False, max_depth=ONE_HEAD_MAX_DEPTH, **HEAD)
+  else:
+    anchors = (FIXED_ANCHOR,) if variant == "fixed_anchor" else ANCHORS  # the paper's pool
+    config = model_config("metric_solver", dict(ENCODER), anchors=anchors, **HEAD)
+    config.truncated = variant == "no_mask"
+  # 8 hidden features instead of DAv2's 32 in the heads' last layer: it runs at the full 84 px.
+  config.head_hidden_features = HEAD_HIDDEN_FEATURES
+  config.input_size = CROP
+  return config
 
 
 def _loss(variant):
@@ -63,9 +66,9 @@ def get_config(arg=None):
     raise ValueError(f"configs/demo.py: variant {variant!r}, expected one of {VARIANTS}")
   config = ml_collections.ConfigDict()
   config.seed = 0
-  # ~0.38 CPU-seconds a step: ~8.5 minutes on 2 free cores, so that `make demo` stays
-  # well within 15 minutes with its set-up. Short sweeps at equal steps found lr 1e-3,
-  # batch 4 (twice the steps) and a 2x wider, deeper encoder no better.
+  # Sized so that `make demo` stays well within 15 minutes on 2 cores with its set-up
+  # (docs/BENCHMARKS.md). Short sweeps at equal steps found lr 1e-3, batch 4 (twice the
+  # steps) and a 2x wider, deeper encoder no better.
   config.total_steps = 2200
   config.batch_size = 8
   config.log_every = 25

@@ -1,15 +1,20 @@
 """The paper's pretraining mixture: seven datasets (supplement, "Datasets for training").
 
-`config.data.sources` is in the form `msjax.data.pipeline` reads: per dataset
+`sources(data_dir)` is in the form `msjax.data.pipeline` reads: per dataset
 the registered source `name`, its `kwargs` (root folder, split, and any other
 reader argument) and a `weight`. The weight is the paper's pair count over the
 total, so a sample comes from a dataset in proportion to its size, as pooling
-all pairs would; `pairs` keeps the count. The roots sit under one data folder,
-given as the config argument (`--config=configs/pretrain_mixture.py:/my/data`,
-default "data"); a different folder per dataset is an edit of `ROOTS` below.
+all pairs would; `pairs` keeps the count. configs/pretrain_vitl.py trains on
+it. The roots sit under one data folder; a different folder per dataset is an
+edit of `ROOTS` below.
+
+`get_config(data_dir)` (`configs/pretrain_mixture.py:/my/data`, default
+"data") returns the mixture alone, as `config.data.sources`, for inspection.
 """
 
 import ml_collections
+
+from configs import common
 
 # Pairs per dataset as the paper's supplement lists them.
 PAIRS = {
@@ -26,8 +31,8 @@ PAIRS = {
 ROOTS = {
     "eth3d": ("eth3d", dict(split="train")),
     "dsec": ("dsec", dict(split="train")),
-    # Scene20 is held out: configs/eval_vkitti2.py evaluates on it.
-    "vkitti2": ("vkitti2", dict(split="train", scenes=("Scene01", "Scene02", "Scene06", "Scene18"))),
+    # Scene20 is held out: configs/eval.py:benchmark=vkitti2 evaluates on it.
+    "vkitti2": ("vkitti2", dict(split="train", scenes=common.VKITTI2_TRAIN_SCENES)),
     "mvs_synth": ("mvs_synth", dict(split="train", resolution="1080")),
     "hypersim": ("hypersim", dict(split="train")),
     "diml": ("diml", dict(split="train")),
@@ -35,15 +40,18 @@ ROOTS = {
 }
 
 
+def sources(data_dir="data"):
+  """The seven training sources under `data_dir`, weighted by their pair counts."""
+  total = sum(PAIRS.values())
+  return [dict(name=name, weight=PAIRS[name] / total, pairs=PAIRS[name],
+               kwargs=dict(root=f"{data_dir}/{folder}", **kwargs))
+          for name, (folder, kwargs) in ROOTS.items()]
+
+
 def get_config(data_dir=None):
   data_dir = data_dir or "data"
-  total = sum(PAIRS.values())
   config = ml_collections.ConfigDict()
   config.data_dir = data_dir
   config.data = ml_collections.ConfigDict()
-  config.data.sources = [
-      dict(name=name, weight=PAIRS[name] / total, pairs=PAIRS[name],
-           kwargs=dict(root=f"{data_dir}/{folder}", **kwargs))
-      for name, (folder, kwargs) in ROOTS.items()
-  ]
+  config.data.sources = sources(data_dir)
   return config

@@ -37,6 +37,6 @@ def test_pretrain_mixture_weights_follow_pair_counts():
                                                ("diode_indoor", "diode"), ("diode_outdoor", "diode"),
                                                ("synthia", "synthia")])
 def test_eval_configs_name_reader_and_protocol(benchmark, source):
-  config = load(f"eval_{benchmark}")
+  config = load("eval", f"benchmark={benchmark}")
   assert config.source == source and config.protocol == benchmark
   assert config.root and config.split

@@ -187,10 +187,11 @@ def test_sweep_scores_every_anchor_at_each_truncation_and_resumes(setup):
     runner.run(cfg, str(setup["root"] / "other"), str(workdir), predictor=_MustNotRun())
 
 
-@pytest.mark.parametrize("path", sorted((REPO / "configs").glob("eval_*.py")), ids=lambda p: p.name)
-def test_shipped_eval_configs_name_known_protocols_and_sources(path):
-  spec = importlib.util.spec_from_file_location(path.stem, path)
+@pytest.mark.parametrize("name", ["nyu", "kitti", "ibims", "diode_indoor", "diode_outdoor", "hypersim",
+                                  "synthia", "vkitti2", "synthetic"])
+def test_shipped_eval_configs_name_known_protocols_and_sources(name):
+  spec = importlib.util.spec_from_file_location("eval_config", REPO / "configs" / "eval.py")
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
-  for benchmark in runner.benchmarks_from_config(module.get_config()):
+  for benchmark in runner.benchmarks_from_config(module.get_config(f"benchmark={name}")):
     assert benchmark.source in source_names(), benchmark

@@ -16,8 +16,9 @@ from msjax.train import state as state_lib
 from msjax.train import step as step_lib
 
 CONFIGS = os.path.join(os.path.dirname(__file__), "..", "configs")
-TRAIN_CONFIGS = ("demo", "pretrain_vitl", "finetune_nyu", "finetune_kitti", "ablation_fixed_anchor",
-                 "ablation_no_mask", "ablation_one_head")
+TRAIN_CONFIGS = ("demo", "pretrain_vitl", "finetune:datasets=nyu", "finetune:datasets=kitti", "finetune",
+                 "ablation", "ablation:variant=fixed_anchor", "ablation:variant=no_mask",
+                 "ablation:variant=one_head")
 
 
 def _numpy_poly(step, base, total, warmup, power):
@@ -142,10 +143,11 @@ _TRACED = {}  # model + loss config (JSON) -> output shapes: configs sharing a n
 
 
 def _load_config(name):
+  name, _, arg = name.partition(":")
   spec = importlib.util.spec_from_file_location(name, os.path.join(CONFIGS, f"{name}.py"))
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
-  return module.get_config()
+  return module.get_config(arg) if arg else module.get_config()
 
 
 @pytest.mark.parametrize("name", TRAIN_CONFIGS)
@@ -170,11 +172,15 @@ def test_training_configs_build_their_model_and_loss(name):
   optimizer_lib.make_optimizer(config.optimizer, config.total_steps)
 
 
-def test_validation_averages_per_image_metrics_at_the_largest_anchor():
+@pytest.mark.parametrize("anchor,hard", [(None, True), (120.0, True), (6.0, False)],
+                         ids=["auto", "fixed_hard", "fixed_soft"])
+def test_validation_fuses_as_the_predictor(anchor, hard):
+  """Validation's number is the Predictor's (eval.py's) on the same params and images:
+  the `auto` rule by default, hard fusion at a fixed anchor, soft when asked."""
   from msjax.data import pipeline
   from msjax.data.sources import get_source
   from msjax.evaluate.metrics import depth_metrics
-  from msjax import representation
+  from msjax.inference import Predictor
   from msjax.train.validation import Validation, center_crop_sample
 
   model_config = models.tiny_config()
@@ -187,21 +193,38 @@ def test_validation_averages_per_image_metrics_at_the_largest_anchor():
   shardings = jax.tree.map(lambda _: parallel.replicated(mesh), params)
   source = dict(name="synthetic", kwargs=dict(split="val", size=(42, 56), num_samples=3, scene="mixed"))
   eval_config = ml_collections.ConfigDict(dict(source=source, num_images=3, batch_size=2, crop_size=(28, 28),
-                                               min_depth=1e-3, max_depth=80.0))
+                                               min_depth=1e-3, max_depth=80.0, anchor=anchor, hard_fusion=hard))
   got = Validation(eval_config, model, model_config, {}, mesh, shardings)(params)
 
   reader = get_source("synthetic", **source["kwargs"])
   samples = [center_crop_sample(pipeline.read_sample(reader, i, "synthetic"), (28, 28)) for i in range(3)]
   assert all(s["image"].shape == (28, 28, 3) for s in samples)
-  images = models.normalize_images(np.stack([s["image"] for s in samples]))
-  out = jax.jit(model.apply)({"params": params}, images, jnp.full((3,), len(model_config.anchors) - 1))
-  depth = representation.fuse(out["near"], out["far"], jax.nn.sigmoid(out["mask_logit"]), 120.0)
-  # All three images in one batch here; Validation pads its last batch of 2.
-  per_image = [depth_metrics(np.asarray(depth[i]), s["depth"], s["valid"], max_depth=80.0)
-               for i, s in enumerate(samples)]
+  predictor = Predictor(model, params, model_config, input_size=28, hard_fusion=hard)
+  preds = predictor([s["image"] for s in samples], anchor=anchor)  # None: the Predictor's default, auto
+  per_image = [depth_metrics(pred, s["depth"], s["valid"], max_depth=80.0) for pred, s in zip(preds, samples)]
   assert got["val/images"] == 3
   for name in ("abs_rel", "rmse", "d1"):
     np.testing.assert_allclose(got[f"val/{name}"], np.mean([m[name] for m in per_image]), rtol=1e-4)
+  if anchor is not None:  # the anchor and the fusion rule matter here: another choice gives another number
+    other = predictor([s["image"] for s in samples], anchor="auto")
+    other_rel = np.mean([depth_metrics(p, s["depth"], s["valid"], max_depth=80.0)["abs_rel"]
+                         for p, s in zip(other, samples)])
+    assert not np.isclose(got["val/abs_rel"], other_rel, rtol=1e-3)
+
+
+def test_eval_anchor_defaults_to_auto_and_checks_the_pool():
+  config = models.tiny_config()
+  assert step_lib.eval_anchor(config, {}) == "auto"
+  assert step_lib.eval_anchor(config, {}, "auto") == "auto"
+  assert step_lib.eval_anchor(config, {}, 10) == 10.0
+  with pytest.raises(ValueError, match="eval anchor 7 m is not in the model's pool"):
+    step_lib.eval_anchor(config, {}, 7.0)
+  with pytest.raises(ValueError, match="eval anchor 'near'"):
+    step_lib.eval_anchor(config, {}, "near")
+  no_mask = dict(config.to_dict(), truncated=True)
+  assert step_lib.eval_anchor(no_mask, {}) == max(config.anchors)
+  with pytest.raises(ValueError, match="no_mask"):
+    step_lib.eval_anchor(no_mask, {}, "auto")
 
 
 def test_init_from_takes_the_named_subtrees_and_checks_shapes(tmp_path):

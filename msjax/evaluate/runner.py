@@ -1,7 +1,7 @@
 """Running benchmark protocols: per-image metrics averaged per dataset, a
 resumable `results.json`, and the paper's tables in Markdown.
 
-An evaluation config (`configs/eval_*.py`, read by path) names benchmarks,
+An evaluation config (`configs/eval.py:benchmark=...`, read by path) names benchmarks,
 either one at top level or a list:
 
   config.protocol = 'nyu'                 # a name in protocols.PROTOCOLS

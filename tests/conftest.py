@@ -1,0 +1,43 @@
+"""Shared test set-up: the `slow` marker and the fixtures several files use.
+
+`make test` runs every test (CI's command); `make test-fast` runs
+`-m "not slow"`. A test is slow when it starts processes (train.py runs,
+multi-process training, SIGTERM and kill), compares whole models at 518
+pixels, or compiles the CPU kernels' C++. Files that carry no marker of their
+own are marked here, by file and test name, in `SLOW`.
+"""
+
+import pytest
+
+# File name -> test-name substrings that mark a test slow ("" marks the whole file).
+SLOW = {
+    "test_multiprocess.py": ("",),
+    "test_faults.py": ("",),
+    "test_resume.py": ("",),
+    "test_demo.py": ("",),
+    "test_dav2_parity.py": ("518x518",),
+    "test_torch_model.py": ("518x518", "vits-"),
+    "test_cpu_kernels.py": ("build", "compiler", "another_cpu"),
+    "test_sharding.py": ("every_mesh", "device_count"),
+    "test_configs.py": ("runlocal",),
+}
+
+
+def pytest_configure(config):
+  config.addinivalue_line("markers", "slow: left out by `make test-fast` (see tests/conftest.py)")
+
+
+def is_slow(file_name: str, test_name: str) -> bool:
+  return any(part in test_name for part in SLOW.get(file_name, ()))
+
+
+def pytest_collection_modifyitems(config, items):
+  for item in items:
+    if is_slow(item.path.name, item.name):
+      item.add_marker(pytest.mark.slow)
+
+
+@pytest.fixture(scope="session")
+def jax_cache_dir(tmp_path_factory):
+  """One persistent JAX compilation cache for every train.py / eval.py process of the run."""
+  return tmp_path_factory.getbasetemp() / "jax_compilation_cache"
