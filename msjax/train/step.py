@@ -25,6 +25,7 @@ from msjax.models.layers import normalize_images
 from msjax.train.state import TrainState
 
 BATCH_KEYS = ("image", "depth", "valid", "index")
+AUTO = "auto"
 
 
 def sample_anchor_indices(rng, step, example_index, num_anchors: int):
@@ -120,31 +121,64 @@ def jit_train_step(train_step: Callable, mesh, state_shardings: TrainState) -> C
   )
 
 
+def eval_anchor(model_config, loss_config, anchor: float | str | None = None) -> float | str:
+  """The anchor a Metric-Solver is validated at: 'auto' or metres of a pool entry.
+
+  None means what eval.py and the Predictor do by default: 'auto' (no scene
+  prior), or the largest anchor for a `truncated` (no_mask) model, which has no
+  mask to choose by.
+  """
+  pool = tuple(float(a) for a in model_config["anchors"])
+  truncated = is_truncated(model_config, loss_config)
+  if anchor is None:
+    return max(pool) if truncated else AUTO
+  if isinstance(anchor, str) and anchor == AUTO:
+    if truncated:
+      raise ValueError("eval anchor 'auto' needs the near mask; this no_mask (truncated) model has none: "
+                       "set eval.anchor to metres of a pool anchor")
+    return AUTO
+  try:
+    anchor = float(anchor)
+  except (TypeError, ValueError):
+    raise ValueError(f"eval anchor {anchor!r}: expected 'auto', metres of a pool anchor, or None") from None
+  if anchor not in pool:
+    raise ValueError(f"eval anchor {anchor:g} m is not in the model's pool {pool}")
+  return anchor
+
+
 def make_eval_step(model, model_config, loss_config, mesh, params_shardings,
-                   anchor: float | None = None) -> Callable:
+                   anchor: float | str | None = None, hard_fusion: bool = True) -> Callable:
   """eval_step(params, images uint8 [B, H, W, 3]) -> metres [B, H, W], jitted over the mesh.
 
-  Metric-Solver is evaluated at one fixed anchor of the pool, by default the
-  largest (its mask calls the most pixels near, and its far head covers the
-  rest); `truncated` (no_mask) models fuse by truncation. one_head predicts metres.
+  Metric-Solver fuses as msjax.inference.Predictor and eval.py do, so that a
+  validation number is the number eval.py would report on the same images
+  (docs/METHOD.md, "Fusion" and "The auto rule"): `anchor` is resolved by
+  `eval_anchor` (default 'auto': `representation.fuse_auto` over every pool
+  anchor); a fixed anchor fuses hard by default (`hard_fusion=False`: soft,
+  m * near + (1 - m) * far); a `truncated` (no_mask) model fuses by
+  truncation. one_head predicts metres.
   """
   name = model_config["name"]
   if name == "metric_solver":
     pool = tuple(float(a) for a in model_config["anchors"])
-    anchor = max(pool) if anchor is None else float(anchor)
-    if anchor not in pool:
-      raise ValueError(f"eval anchor {anchor} m is not in the model's pool {pool}")
-    anchor_index = pool.index(anchor)
+    anchor = eval_anchor(model_config, loss_config, anchor)
     k = float(model_config.get("k", representation.DEFAULT_K))
     eps = float(model_config.get("eps", representation.DEFAULT_EPS))
     truncated = is_truncated(model_config, loss_config)
 
     def predict(params, images):
-      idx = jnp.full((images.shape[0],), anchor_index, jnp.int32)
-      out = model.apply({"params": params}, normalize_images(images), idx)
+      x = normalize_images(images)
+      if anchor == AUTO:
+        out = model.apply({"params": params}, x, method="auto_heads")  # near, mask_logit [B, A, H, W]
+        return representation.fuse_auto(jnp.moveaxis(out["near"], 1, 0),
+                                        jax.nn.sigmoid(jnp.moveaxis(out["mask_logit"], 1, 0)), out["far"],
+                                        pool, k, eps)
+      idx = jnp.full((images.shape[0],), pool.index(anchor), jnp.int32)
+      out = model.apply({"params": params}, x, idx)
       if truncated:
         return representation.fuse_truncated(out["near"], out["far"], anchor, k, eps)
-      return representation.fuse(out["near"], out["far"], jax.nn.sigmoid(out["mask_logit"]), anchor, k, eps)
+      return representation.fuse(out["near"], out["far"], jax.nn.sigmoid(out["mask_logit"]), anchor, k, eps,
+                                 hard=hard_fusion)
   else:
     def predict(params, images):
       return model.apply({"params": params}, normalize_images(images))["depth"]

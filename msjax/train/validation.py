@@ -2,9 +2,12 @@
 
 The images are read once, resized to cover `crop_size` and centre-cropped
 (the deterministic twin of the training transform), so the numbers of one run
-are comparable from step to step. Metric-Solver is evaluated at one anchor of
-its pool, the largest unless `anchor` is set (see step.make_eval_step); this
-is a cheap progress signal, not the paper's protocol (that is `eval.py`).
+are comparable from step to step. Metric-Solver's depth is fused as eval.py
+and the Predictor fuse it (step.make_eval_step, docs/METHOD.md): the `auto`
+anchor rule unless `anchor` is set, hard fusion unless `hard_fusion` is
+False, so the best checkpoint is picked by the number eval.py reports. The
+images are centre crops without flip TTA: a progress signal on held-out
+images, not a benchmark protocol (that is `eval.py`).
 """
 
 from __future__ import annotations
@@ -31,7 +34,9 @@ class Validation:
   """`validation(params) -> dict(val/<metric>=mean over images, val/images=n)`.
 
   eval_config keys: source (dict(name, kwargs)), num_images, batch_size,
-  crop_size, min_depth, max_depth (None: no cap), anchor (metres or None).
+  crop_size, min_depth, max_depth (None: no cap), anchor ('auto', metres of a
+  pool anchor, or None: 'auto', the largest for a no_mask model), hard_fusion
+  (default True; False: soft fusion at a fixed anchor).
   """
 
   def __init__(self, eval_config, model, model_config, loss_config, mesh, params_shardings):
@@ -52,7 +57,8 @@ class Validation:
     self.max_depth = None if max_depth is None else float(max_depth)
     self.mesh = mesh
     self.predict = make_eval_step(model, model_config, loss_config, mesh, params_shardings,
-                                  anchor=eval_config.get("anchor"))
+                                  anchor=eval_config.get("anchor"),
+                                  hard_fusion=bool(eval_config.get("hard_fusion", True)))
 
   def _global_images(self, images: np.ndarray):
     # Every process holds the whole validation batch; each contributes its block of rows.
