@@ -1,9 +1,8 @@
 """The train step under glibc's malloc, tcmalloc and jemalloc (LD_PRELOAD), msjax and PyTorch.
 
-XLA:CPU allocates a program's temporaries afresh on every call (3.8 GB for
-the ViT-S step at batch 2): glibc serves blocks this large with mmap and
-returns them with munmap, so every step faults every page in again (~1.4M
-minor faults per step). tcmalloc keeps freed memory mapped. This script
+XLA:CPU allocates a program's temporaries afresh on every call: glibc serves
+blocks this large with mmap and returns them with munmap, so every step
+faults every page in again. tcmalloc keeps freed memory mapped. This script
 measures what that costs: each (framework, allocator) pair runs in a fresh
 process (LD_PRELOAD is read at start-up), the pairs alternating round by
 round; each process builds bench/train_step.py's step, runs 2 warm-up
@@ -14,10 +13,8 @@ such (Debian: `apt-get install libtcmalloc-minimal4 libjemalloc2`).
                             [--allocators glibc,tcmalloc,jemalloc]
 
 With `--allocators glibc` it is the train step of bench/train_step.py with
-each framework alone in its process. Beside PyTorch in one process (each
-msjax step right after a PyTorch one), msjax's step took 5.27-5.39 s
-against 4.85-4.96 s alone (session 6, /tmp script): the same ~300k page
-faults per step, but 0.85-0.98 s of system time against 0.47.
+each framework alone in its process. The measured numbers are in
+docs/BENCHMARKS.md ("The memory allocator").
 """
 
 from __future__ import annotations

@@ -85,7 +85,7 @@ def mixture_by_size(sizes, sources):
 
 
 def runlocal(config):
-  """`config` turned into a run a laptop CPU finishes in seconds (big_vision's `runlocal`).
+  """`config` turned into a run a laptop CPU finishes in a minute or two (big_vision's `runlocal`).
 
   The same model kind, anchor pool, loss and optimizer on a tiny encoder;
   2 steps of batch 2 on synthetic scenes, a checkpoint and a validation at

@@ -11,7 +11,7 @@ of each Table 2 sub-table does.
   python train.py --config configs/finetune.py:data=/my/data,init=runs/pretrain_vitl \
       --workdir runs/finetune
   python train.py --config configs/finetune.py:datasets=nyu,data=/my/data --workdir runs/finetune_nyu
-  python train.py --config configs/finetune.py:runlocal --workdir /tmp/try   # seconds, on a CPU
+  python train.py --config configs/finetune.py:runlocal --workdir /tmp/try   # 2 tiny steps on a CPU
 
 Config argument (comma-separated key=value): `datasets` (nyu, kitti or
 nyu+kitti), `data` the folder holding `nyu/` (BTS's `sync` layout for

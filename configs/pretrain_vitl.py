@@ -8,7 +8,7 @@ decoder at 10x).
   msjax convert --from dav2 depth_anything_v2_vitl.pth --into metric_solver --out runs/dav2_vitl
   python train.py --config configs/pretrain_vitl.py:data=/my/data,init=runs/dav2_vitl \
       --workdir runs/pretrain_vitl [--config.batch_size=64 --config.mesh.fsdp=8 ...]
-  python train.py --config configs/pretrain_vitl.py:runlocal --workdir /tmp/try   # seconds, on a CPU
+  python train.py --config configs/pretrain_vitl.py:runlocal --workdir /tmp/try   # 2 tiny steps on a CPU
 
 Config argument (comma-separated key=value): `data` the folder holding one
 folder per dataset (default "data"), `init` the converted Depth Anything V2

@@ -2,14 +2,12 @@
 
 XLA:CPU in jaxlib 0.10 hands three kinds of op to YNNPACK by default
 (`xla_cpu_experimental_ynn_fusion_type`: REDUCE, INDIVIDUAL_DOT and
-INDIVIDUAL_CONVOLUTION). Its convolutions are slower than XLA's own on the
-DPT heads' 3x3 convs: [2, 148, 148, 64] forward 38.9 ms against 26.0 ms on
-a 2-core AMD EPYC (Zen 2). msjax keeps YNNPACK for dots and reductions and
-leaves convolutions to XLA: on that machine the ViT-S train step at 518x518,
-batch 2, took 10.57 s against 11.05 s with XLA's defaults, the one-anchor
-forward 1.43-1.45 s against 1.52-1.59 s and the 8-anchor `auto_heads`
-forward 2.97 s against 3.41 s (both programs compiled in one process and
-timed alternately; docs/BENCHMARKS.md).
+INDIVIDUAL_CONVOLUTION). Its convolutions were slower than XLA's own on the
+DPT heads' 3x3 convs, so msjax keeps YNNPACK for dots and reductions and
+leaves convolutions to XLA; turning YNNPACK's reductions off too made the
+train step slower, so they stay. A YNNPACK reduction can still take in the
+convolution it reduces (tests/test_xla_options.py). The A/Bs, their machine
+and date are in docs/BENCHMARKS.md.
 
 The options go to each jit (`compiler_options`), not into XLA_FLAGS: that is
 the user's, read once per process, before msjax could change it. Only on
@@ -20,12 +18,6 @@ too, or the process runs with
 (the same set). jax accepts compiler options only on the outermost jit, so
 msjax's jitted functions (the train and eval steps, the predictors) are not
 for calling inside another jit.
-
-With YNNPACK's reductions off too, the train step was 7% slower (11.02 s
-against 10.30 s), so they stay. A YNNPACK reduction can still take in the
-convolution it reduces (tests/test_xla_options.py). Measured on the EPYC
-only; on the Intel Xeon of the earlier benchmarks it was not
-(docs/BENCHMARKS.md).
 """
 
 from __future__ import annotations

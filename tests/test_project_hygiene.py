@@ -1,0 +1,73 @@
+"""The project as a newcomer meets it: a short README, a project that speaks
+only of itself, and a `make test-fast` that leaves the slow tests out."""
+
+import re
+import shlex
+import subprocess
+from pathlib import Path
+
+import conftest
+
+REPO = Path(__file__).resolve().parents[1]
+README_MAX_LINES = 200
+# Development work periods are no part of the project: not in its docs, code,
+# bench output or file names (tests/ may use pytest's own "session" scope).
+FORBIDDEN = re.compile(r"\bsessions?\b", re.IGNORECASE)
+
+
+def _tracked_files():
+  listed = subprocess.run(["git", "ls-files", "-z"], cwd=REPO, capture_output=True, check=True).stdout
+  return [name for name in listed.decode().split("\0") if name]
+
+
+def test_readme_is_short():
+  lines = (REPO / "README.md").read_text(encoding="utf-8").count("\n")
+  assert lines <= README_MAX_LINES, f"README.md: {lines} lines, at most {README_MAX_LINES}"
+
+
+def test_no_tracked_file_outside_tests_speaks_of_sessions():
+  hits = []
+  for name in _tracked_files():
+    if name.startswith("tests/"):
+      continue
+    if FORBIDDEN.search(name):
+      hits.append(f"{name} (its name)")
+      continue
+    path = REPO / name
+    if not path.is_file():
+      continue
+    try:
+      text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+      continue  # binary (pictures)
+    for number, line in enumerate(text.splitlines(), 1):
+      if FORBIDDEN.search(line):
+        hits.append(f"{name}:{number}: {line.strip()[:100]}")
+  assert not hits, f"{len(hits)} lines speak of sessions:\n" + "\n".join(hits[:40])
+
+
+def _make_command(target):
+  """The pytest command line `make TARGET` runs (make -n prints it, runs nothing)."""
+  printed = subprocess.run(["make", "-n", target], cwd=REPO, capture_output=True, text=True, check=True).stdout
+  [line] = [line for line in printed.splitlines() if " pytest " in line]
+  return line
+
+
+def test_make_test_fast_leaves_out_exactly_the_slow_tests():
+  fast, full = _make_command("test-fast"), _make_command("test")
+  assert "-m" in shlex.split(fast) and "-m" not in shlex.split(full)
+  listed = subprocess.run(f"{fast} --collect-only -q", shell=True, cwd=REPO, capture_output=True, text=True,
+                          timeout=600)
+  assert listed.returncode == 0, listed.stdout[-3000:] + listed.stderr[-3000:]
+  ids = [line for line in listed.stdout.splitlines() if "::" in line]
+  summary = re.search(r"(\d+)/(\d+) tests collected \((\d+) deselected\)", listed.stdout)
+  assert summary, listed.stdout[-500:]
+  selected, total, deselected = map(int, summary.groups())
+  assert selected == len(ids) and selected + deselected == total
+  slow_files = [name for name, parts in conftest.SLOW.items() if "" in parts]
+  assert not [i for i in ids if i.split("::")[0].rsplit("/", 1)[-1] in slow_files]
+  for node in ids:
+    file_name, _, test_name = node.partition("::")
+    assert not conftest.is_slow(Path(file_name).name, test_name), node
+  # The slow tier holds the whole-file entries at least: one test each.
+  assert deselected >= len(slow_files) and selected > deselected
