@@ -3,8 +3,11 @@
   python eval.py --config configs/eval.py:benchmark=nyu,data=/my/data --checkpoint DIR --workdir OUT
   python eval.py --config configs/eval.py:benchmark=synthetic --checkpoint DIR --workdir OUT --anchors sweep
 
-Writes OUT/results.json (per dataset: protocol, mean metrics, image counts)
-and OUT/results.md (the paper's Table 1, and Table 5 with --anchors sweep).
+Writes OUT/results.json (per dataset: protocol, anchor rule, mean metrics,
+image counts) and OUT/results.md (the paper's Table 1, and Table 5 with
+--anchors sweep). `--anchors auto`, the default, uses no scene prior, as the
+paper claims (docs/METHOD.md); `--anchors protocol` is each benchmark's fixed
+anchor.
 Datasets already in OUT/results.json are kept and skipped, so a stopped run
 resumes where it left off. `--config.key=value` overrides config fields.
 """
@@ -23,9 +26,11 @@ _CONFIG = config_flags.DEFINE_config_file("config", None, "evaluation config fil
 _CHECKPOINT = flags.DEFINE_string("checkpoint", None, "model directory or training workdir")
 _WORKDIR = flags.DEFINE_string("workdir", None, "output directory for results.json and results.md")
 _ANCHORS = flags.DEFINE_string(
-    "anchors", None,
-    "default: each protocol's anchor; 'sweep': also every pool anchor and 'auto' at each "
-    "truncation depth (Table 5); 'auto' or metres: that anchor for every benchmark")
+    "anchors", "auto",
+    "'auto' (default): the per-pixel auto rule over every pool anchor, no scene prior; "
+    "'protocol': each benchmark's fixed anchor (its cap, 10 m indoors, 80 m outdoors); "
+    "'sweep': Table 1 by 'auto', plus every pool anchor and 'auto' at each truncation depth "
+    "(Table 5); metres: that pool anchor for every benchmark")
 _INPUT_SIZE = flags.DEFINE_integer("input_size", None,
                                    "network input side (default: the checkpoint's, else 518)")
 _LIMIT = flags.DEFINE_integer("limit", None, "evaluate only the first N images of each benchmark")

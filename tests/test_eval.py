@@ -1,6 +1,7 @@
 """eval.py end to end on tiny fixtures in two benchmark formats (iBims-1 and
-DIODE), checked against metrics computed here on the same predictions; the
-anchor sweep, resuming, and the shipped evaluation configs."""
+DIODE), checked against metrics computed here on the same predictions, under
+each anchor rule (`auto`, the default; `protocol`; `sweep`); resuming, and the
+shipped evaluation configs."""
 
 import importlib.util
 import json
@@ -110,7 +111,7 @@ def expected_dataset(predictor, source, anchor, cap):
   return mean(hand, ("abs_rel", "rmse", "d1")), mean(lib, METRIC_NAMES), len(hand), skipped
 
 
-def test_eval_py_writes_results_equal_to_metrics_computed_here(setup):
+def test_eval_py_defaults_to_auto_and_writes_results_equal_to_metrics_computed_here(setup):
   workdir = setup["root"] / "out"
   env = dict(os.environ, HF_HUB_OFFLINE="1")
   done = subprocess.run(
@@ -123,10 +124,12 @@ def test_eval_py_writes_results_equal_to_metrics_computed_here(setup):
   datasets = results["datasets"]
   assert list(datasets) == ["ibims", "diode_outdoor"]
 
+  # The default rule is `auto`: the Predictor's per-pixel rule over every anchor, on every benchmark.
   ibims = get_source("ibims", root=setup["root"] / "ibims")
-  hand, lib, images, skipped = expected_dataset(setup["predictor"], ibims, 10.0, 10.0)
+  hand, lib, images, skipped = expected_dataset(setup["predictor"], ibims, "auto", 10.0)
   got = datasets["ibims"]
-  assert (got["images"], got["skipped"], got["failed"], got["anchor"]) == (2, 1, [], "10")
+  assert (got["images"], got["skipped"], got["failed"], got["anchor_rule"], got["anchor"]) == (
+      2, 1, [], "auto", "auto")
   assert (images, skipped) == (2, 1)
   for key, value in hand.items():
     assert np.isclose(got["metrics"][key], value, rtol=1e-5), key
@@ -134,9 +137,9 @@ def test_eval_py_writes_results_equal_to_metrics_computed_here(setup):
     assert np.isclose(got["metrics"][key], value, rtol=1e-5), key
 
   diode = get_source("diode", root=setup["root"] / "diode", split="val", scene="outdoor")
-  hand, lib, images, skipped = expected_dataset(setup["predictor"], diode, 80.0, 80.0)
+  hand, lib, images, skipped = expected_dataset(setup["predictor"], diode, "auto", 80.0)
   got = datasets["diode_outdoor"]
-  assert (got["images"], got["skipped"], got["anchor"]) == (2, 0, "80")
+  assert (got["images"], got["skipped"], got["anchor_rule"], got["anchor"]) == (2, 0, "auto", "auto")
   assert len(got["failed"]) == 1 and "_depth_mask.npy" in got["failed"][0]
   for key, value in {**hand, **lib}.items():
     assert np.isclose(got["metrics"][key], value, rtol=1e-5), key
@@ -145,11 +148,51 @@ def test_eval_py_writes_results_equal_to_metrics_computed_here(setup):
   assert "ibims δ1 ↑ | ibims REL ↓ | ibims RMSE ↓" in table
   row = next(line for line in table.splitlines() if line.startswith("| msjax |"))
   assert f"{datasets['diode_outdoor']['metrics']['rmse']:.3f}" in row
+  assert "Anchor rule: `auto`" in table and "| ibims | auto | auto | 2 | 1 | 0 |" in table
   assert "Table 1" in done.stdout
+
+
+def _eval_two_config(setup, count=None):
+  spec = importlib.util.spec_from_file_location("eval_two", setup["config"])
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  cfg = module.get_config()
+  if count is not None:
+    cfg.benchmarks = cfg.benchmarks[:count]
+  return cfg
+
+
+def test_protocol_rule_uses_each_benchmark_s_fixed_anchor(setup):
+  workdir = setup["root"] / "protocol"
+  predictor = setup["predictor"]
+  results = runner.run(_eval_two_config(setup), setup["checkpoint"], str(workdir), anchors="protocol",
+                       predictor=predictor, progress=False)
+  datasets = results["datasets"]
+  for name, source, anchor in [
+      ("ibims", get_source("ibims", root=setup["root"] / "ibims"), 10.0),
+      ("diode_outdoor", get_source("diode", root=setup["root"] / "diode", split="val", scene="outdoor"), 80.0)]:
+    got = datasets[name]
+    assert (got["anchor_rule"], got["anchor"]) == ("protocol", f"{anchor:g}")
+    hand, lib, _, _ = expected_dataset(predictor, source, anchor, anchor)
+    for key, value in {**hand, **lib}.items():
+      assert np.isclose(got["metrics"][key], value, rtol=1e-5), (name, key)
+  table = (workdir / "results.md").read_text()
+  assert "Anchor rule: `protocol`" in table and "| ibims | protocol | 10 |" in table
+  # Another rule is another request: `auto` is evaluated, not read from the protocol entries.
+  with pytest.raises(AssertionError, match="evaluated again"):
+    runner.run(_eval_two_config(setup, 1), setup["checkpoint"], str(workdir), anchors="auto",
+               predictor=_MustNotRun(), progress=False)
+
+
+def test_an_unknown_anchor_rule_is_a_clear_error(setup):
+  with pytest.raises(ValueError, match="--anchors 'cap': expected 'auto', 'protocol', 'sweep' or metres"):
+    runner.run(_eval_two_config(setup), setup["checkpoint"], str(setup["root"] / "bad"), anchors="cap",
+               predictor=_MustNotRun())
 
 
 class _MustNotRun:
   anchors = ANCHORS
+  truncated = False
   batch_size = 4
 
   def __call__(self, *args, **kwargs):
@@ -158,16 +201,15 @@ class _MustNotRun:
 
 def test_sweep_scores_every_anchor_at_each_truncation_and_resumes(setup):
   workdir = setup["root"] / "sweep"
-  spec = importlib.util.spec_from_file_location("eval_two", setup["config"])
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  cfg = module.get_config()
-  cfg.benchmarks = cfg.benchmarks[:1]
+  cfg = _eval_two_config(setup, 1)
   assert [b.name for b in runner.benchmarks_from_config(cfg)] == ["ibims"]
   predictor = setup["predictor"]
   results = runner.run(cfg, setup["checkpoint"], str(workdir), anchors="sweep", predictor=predictor,
                        progress=False)
-  sweep = results["datasets"]["ibims"]["sweep"]
+  entry = results["datasets"]["ibims"]
+  assert (entry["anchor_rule"], entry["anchor"]) == ("sweep", "auto")  # Table 1 by `auto`
+  assert entry["metrics"] == entry["sweep"]["auto"]["10"]  # the auto row at the cap is Table 1's number
+  sweep = entry["sweep"]
   assert list(sweep) == ["2", "10", "80", "auto"]
   assert all(list(row) == ["2", "4", "10"] for row in sweep.values())
   source = get_source("ibims", root=setup["root"] / "ibims")
@@ -183,6 +225,8 @@ def test_sweep_scores_every_anchor_at_each_truncation_and_resumes(setup):
   again = runner.run(cfg, setup["checkpoint"], str(workdir), anchors="sweep", predictor=_MustNotRun(),
                      progress=False)
   assert again == json.loads((workdir / "results.json").read_text()) == results
+  # A sweep's Table 1 is `auto`: an `auto` request is answered by it too.
+  assert runner.run(cfg, setup["checkpoint"], str(workdir), predictor=_MustNotRun(), progress=False) == results
   with pytest.raises(ValueError, match="holds results of checkpoint"):
     runner.run(cfg, str(setup["root"] / "other"), str(workdir), predictor=_MustNotRun())
 

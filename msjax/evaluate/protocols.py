@@ -18,9 +18,10 @@ Anything V2's `metric_depth` validation) and the paper's supplement:
                 and every source's image has its ground truth's size
   flip TTA      the mean of the prediction and the un-flipped prediction of
                 the horizontally flipped image (the paper's supplement)
-  anchor        a fixed pool anchor per benchmark, the cap by default (the
-                paper's Table 5: an anchor is best on depths up to itself), or
-                'auto'
+  anchor        the benchmark's fixed pool anchor, used by eval.py's
+                `--anchors protocol` only (its default rule, `auto`, chooses no
+                anchor per benchmark; docs/METHOD.md): the cap by default (the
+                paper's Table 5: an anchor is best on depths up to itself)
   images        metrics are per image, then averaged; an image with fewer than
                 MIN_VALID_PIXELS evaluated pixels is skipped and counted (as
                 Depth Anything V2's validation does)
@@ -66,7 +67,7 @@ class Protocol:
   crop: str | None = None         # 'eigen' | 'garg' | None
   kb_crop: bool = False           # KITTI: predict and evaluate on the KB crop
   flip_tta: bool = True
-  anchor: float | str | None = None  # metres, 'auto'; None = the cap
+  anchor: float | str | None = None  # metres, 'auto'; None = the cap (`--anchors protocol`)
   truncations: tuple[float, ...] = ()
 
   @property

@@ -13,10 +13,25 @@ either one at top level or a list:
 or
   config.benchmarks = [ConfigDict(protocol=..., source=..., ...), ...]
 
-`results.json` holds, per dataset, the protocol used, the mean metrics, the
-number of images evaluated, skipped (< MIN_VALID_PIXELS pixels) and failed
-(unreadable: their messages), and with a sweep one metrics dict per
-(anchor, truncation depth). A dataset already in it is not run again.
+Anchor rules (eval.py's `--anchors`, docs/METHOD.md "Evaluation anchors"):
+
+  auto      (default) every pool anchor, each pixel from the smallest anchor
+            whose mask says near (`representation.fuse_auto`): no scene prior,
+            the setting of the paper's claim (Sec. 5) and of a paper-style
+            comparison; a no_mask model, which has no mask, runs at its
+            largest anchor
+  protocol  each benchmark's fixed anchor (protocols.Protocol.anchor, by
+            default its evaluation cap: 10 m indoors, 80 m outdoors), which
+            uses the scene type
+  sweep     Table 1 by `auto`, and Table 5: every pool anchor and `auto`
+            scored at each of the protocol's truncation depths
+  metres    that pool anchor on every benchmark (rule `fixed`)
+
+`results.json` holds, per dataset, the protocol used, the anchor rule and the
+anchor of its Table 1 numbers, the mean metrics, the number of images
+evaluated, skipped (< MIN_VALID_PIXELS pixels) and failed (unreadable: their
+messages), and with a sweep one metrics dict per (anchor, truncation depth).
+A dataset already in it under the same request is not run again.
 """
 
 from __future__ import annotations
@@ -35,6 +50,15 @@ from msjax.evaluate import protocols
 from msjax.evaluate.metrics import METRIC_NAMES
 from msjax.inference import AUTO, Predictor
 
+AUTO_RULE, PROTOCOL_RULE, SWEEP_RULE, FIXED_RULE = "auto", "protocol", "sweep", "fixed"
+RULES = {
+    AUTO_RULE: "`auto`: every pool anchor, each pixel from the smallest anchor whose mask says near "
+               "(no scene prior)",
+    PROTOCOL_RULE: "`protocol`: each benchmark's fixed anchor, by default its evaluation cap "
+                   "(uses the scene type)",
+    SWEEP_RULE: "`sweep`: Table 1 by `auto`; Table 5 scores every pool anchor and `auto`",
+    FIXED_RULE: "`fixed`: one pool anchor for every benchmark",
+}
 RESULTS_FILE = "results.json"
 TABLES_FILE = "results.md"
 SOURCE_KEYS = ("root", "split")
@@ -127,16 +151,50 @@ def anchor_label(anchor: float | str | None) -> str:
   return f"{float(anchor):g}"
 
 
+def parse_anchors(anchors: str | float | None) -> tuple[str, float | str | None]:
+  """(rule, anchor) of an `--anchors` value: ('auto', 'auto'), ('protocol', None),
+  ('sweep', 'auto') or ('fixed', metres); None is 'auto'."""
+  if anchors is None or anchors == AUTO_RULE:
+    return AUTO_RULE, AUTO
+  if anchors == PROTOCOL_RULE:
+    return PROTOCOL_RULE, None
+  if anchors == SWEEP_RULE:
+    return SWEEP_RULE, AUTO
+  try:
+    return FIXED_RULE, float(anchors)
+  except (TypeError, ValueError):
+    raise ValueError(f"--anchors {anchors!r}: expected 'auto', 'protocol', 'sweep' or metres of a "
+                     "pool anchor") from None
+
+
+def table_anchor(predictor: Predictor, protocol: protocols.Protocol, rule: str,
+                 anchor: float | str | None) -> float | str | None:
+  """The anchor of a dataset's Table 1 numbers under `rule` (None for a one_head model).
+
+  `auto` on a no_mask model, which has no mask to choose by, is its largest
+  anchor: still one rule for every benchmark, with no scene prior.
+  """
+  if not predictor.anchors:
+    return None
+  if rule == PROTOCOL_RULE:
+    return protocol.default_anchor
+  if anchor == AUTO and predictor.truncated:
+    return max(predictor.anchors)
+  return anchor
+
+
 def evaluate_benchmark(predictor: Predictor, benchmark: Benchmark, source, *,
-                       anchor: float | str | None = None, sweep: bool = False,
+                       anchors: str | float | None = AUTO_RULE,
                        limit: int | None = None, progress: bool = True) -> dict:
   """Evaluates one dataset; returns its results entry (see the module docstring).
 
-  `anchor` replaces the protocol's anchor; with `sweep`, every sweep anchor is
-  also run and scored at each of the protocol's truncation depths.
+  `anchors` is the anchor rule (`parse_anchors`); with 'sweep', every sweep
+  anchor is also run and scored at each of the protocol's truncation depths.
   """
   protocol = benchmark.protocol
-  anchor = (protocol.default_anchor if anchor is None else anchor) if predictor.anchors else None
+  rule, anchor = parse_anchors(anchors)
+  sweep = rule == SWEEP_RULE
+  anchor = table_anchor(predictor, protocol, rule, anchor)
   main_label = anchor_label(anchor)
   truncations = [anchor_label(t) for t in protocol.truncations]
   sweep_rows = [anchor_label(a) for a in sweep_anchors(predictor)] if sweep else []
@@ -175,6 +233,7 @@ def evaluate_benchmark(predictor: Predictor, benchmark: Benchmark, source, *,
       protocol=dict(dataclasses.asdict(protocol), truncations=list(protocol.truncations)),
       source=benchmark.source,
       source_kwargs=benchmark.source_kwargs,
+      anchor_rule=rule,
       anchor=main_label,
       limit=limit,
       metrics=_mean(main),
@@ -209,24 +268,30 @@ def save_results(workdir: str, results: dict) -> None:
     f.write(markdown_tables(results))
 
 
-def _is_done(entry: dict | None, protocol: protocols.Protocol, anchor, sweep: bool,
-             limit: int | None) -> bool:
-  """Whether a results entry already answers this request (same anchor, limit, sweep)."""
-  if entry is None or entry.get("limit") != limit or (sweep and "sweep" not in entry):
+def _is_done(entry: dict | None, rule: str, anchor, limit: int | None) -> bool:
+  """Whether a results entry already answers this request (same rule or anchor, limit, sweep)."""
+  if entry is None or entry.get("limit") != limit or (rule == SWEEP_RULE and "sweep" not in entry):
     return False
-  wanted = anchor_label(protocol.default_anchor if anchor is None else anchor)
-  return entry.get("anchor") in (wanted, anchor_label(None))
+  if entry.get("anchor") == anchor_label(None):  # one_head: no anchor to choose
+    return True
+  if rule in (AUTO_RULE, SWEEP_RULE):  # a sweep's Table 1 is `auto`
+    return entry.get("anchor_rule") in (AUTO_RULE, SWEEP_RULE)
+  if rule == PROTOCOL_RULE:
+    return entry.get("anchor_rule") == PROTOCOL_RULE
+  return entry.get("anchor") == anchor_label(anchor)
 
 
-def run(config: Any, checkpoint: str, workdir: str, *, anchors: str | float | None = None,
+def run(config: Any, checkpoint: str, workdir: str, *, anchors: str | float | None = AUTO_RULE,
         limit: int | None = None, input_size: int | None = None,
         predictor: Predictor | None = None, progress: bool = True) -> dict:
   """Evaluates every benchmark of `config` not yet in WORKDIR/results.json.
 
-  `anchors`: None (each protocol's anchor), 'sweep' (also Table 5), 'auto' or
-  metres (that anchor for every benchmark). `limit`: images per benchmark.
-  `predictor` replaces the checkpoint's (whose path still keys the results).
+  `anchors`: the anchor rule, 'auto' (default; also None), 'protocol',
+  'sweep' or metres (see the module docstring). `limit`: images per
+  benchmark. `predictor` replaces the checkpoint's (whose path still keys the
+  results).
   """
+  rule, anchor = parse_anchors(anchors)
   benchmarks = benchmarks_from_config(config)
   results = load_results(workdir)
   checkpoint = os.path.abspath(checkpoint)
@@ -235,17 +300,15 @@ def run(config: Any, checkpoint: str, workdir: str, *, anchors: str | float | No
                      f"{results['checkpoint']}, not {checkpoint}: use another workdir")
   results["checkpoint"] = checkpoint
   datasets = results.setdefault("datasets", {})
-  sweep = anchors == "sweep"
-  anchor = None if anchors in (None, "sweep") else anchors if anchors == AUTO else float(anchors)
   for benchmark in benchmarks:
-    if _is_done(datasets.get(benchmark.name), benchmark.protocol, anchor, sweep, limit):
+    if _is_done(datasets.get(benchmark.name), rule, anchor, limit):
       logging.info("%s: already in %s, kept", benchmark.name, RESULTS_FILE)
       continue
     if predictor is None:
       predictor = Predictor.from_checkpoint(checkpoint, input_size=input_size)
     source = sources.get_source(benchmark.source, **benchmark.source_kwargs)
-    datasets[benchmark.name] = evaluate_benchmark(predictor, benchmark, source, anchor=anchor,
-                                                  sweep=sweep, limit=limit, progress=progress)
+    datasets[benchmark.name] = evaluate_benchmark(predictor, benchmark, source, anchors=anchors,
+                                                  limit=limit, progress=progress)
     save_results(workdir, results)
   save_results(workdir, results)
   return results
@@ -268,12 +331,15 @@ def markdown_tables(results: dict) -> str:
     cells += [_cell(m.get("d1")), _cell(m.get("abs_rel")), _cell(m.get("rmse"))]
   lines.append("| msjax | " + " | ".join(cells) + " |")
   lines.append("")
-  lines.append("| dataset | anchor | images | skipped | failed |")
-  lines.append("|---|---|---|---|---|")
+  rules = list(dict.fromkeys(datasets[n].get("anchor_rule", "?") for n in names))
+  lines.append("Anchor rule: " + "; ".join(RULES.get(r, f"`{r}`") for r in rules) + ".")
+  lines.append("")
+  lines.append("| dataset | anchor rule | anchor | images | skipped | failed |")
+  lines.append("|---|---|---|---|---|---|")
   for n in names:
     d = datasets[n]
-    lines.append(f"| {n} | {d.get('anchor')} | {d.get('images')} | {d.get('skipped')} | "
-                 f"{len(d.get('failed', []))} |")
+    lines.append(f"| {n} | {d.get('anchor_rule', '?')} | {d.get('anchor')} | {d.get('images')} | "
+                 f"{d.get('skipped')} | {len(d.get('failed', []))} |")
   for n in names:
     sweep = datasets[n].get("sweep")
     if not sweep:
