@@ -1,9 +1,12 @@
 """AdamW with a slower encoder, poly decay, clipping and optional accumulation.
 
-The paper (and Depth Anything V2) trains the pretrained encoder at the base
-learning rate and the randomly initialized parts (DPT heads, the anchor
-embedding table) 10x faster. Parameters are told apart by their top-level
-name: `pretrained` is the DINOv2 encoder, everything else is "head".
+The paper gives AdamW and one learning rate, 5e-6 (Sec. 4.1). Training the
+randomly initialized parts (DPT heads, the anchor embedding table) 10x faster
+than the pretrained encoder is msjax's choice, not the paper's: it follows
+Depth Anything V2's metric fine-tuning (docs/METHOD.md, "Optimization"), and
+`head_lr_multiplier=1` gives the paper's single rate. Parameters are told
+apart by their top-level name: `pretrained` is the DINOv2 encoder, everything
+else is "head".
 """
 
 from __future__ import annotations
