@@ -36,7 +36,7 @@ def get_config(arg=None):
   config.data = common.data(pretrain_mixture.sources(arg.data))
   config.optimizer = common.finetune_optimizer()
 
-  # Held out: Hypersim's val split, at the largest anchor of the pool.
+  # Held out: Hypersim's val split, by eval.py's default anchor rule (anchor unset: auto; docs/METHOD.md).
   config.eval = dict(
       source=dict(name="hypersim", kwargs=dict(root=f"{arg.data}/hypersim", split="val")),
       num_images=64, batch_size=8, crop_size=(518, 518), min_depth=1e-3, max_depth=placeholder(float),
