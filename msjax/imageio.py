@@ -14,7 +14,9 @@ starts with the file's path.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 
 import cv2
 import numpy as np
@@ -45,12 +47,35 @@ def read_image(path: str | os.PathLike, min_side: int = MIN_SIDE) -> np.ndarray:
   if data.size == 0:
     raise ImageError(f"{path}: empty file")
   try:
-    image = cv2.imdecode(data, _DECODE_FLAGS)
+    with _native_stderr_silenced():
+      image = cv2.imdecode(data, _DECODE_FLAGS)
   except cv2.error:
     image = None
   if image is None:
     raise ImageError(f"{path}: not a decodable image (corrupt, truncated or not an image file)")
   return to_rgb_uint8(image, where=path, min_side=min_side, bgr=True)
+
+
+@contextlib.contextmanager
+def _native_stderr_silenced():
+  """OpenCV and libpng print their own lines to file descriptor 2 ('libpng error:
+  PNG input buffer is incomplete', '[ WARN:0] ... grfmt_png.cpp') for files that
+  become one ImageError line here: silence them while decoding."""
+  try:
+    saved = os.dup(2)
+  except OSError:  # no stderr to silence
+    yield
+    return
+  try:
+    with open(os.devnull, "w") as devnull:
+      sys.stderr.flush()
+      os.dup2(devnull.fileno(), 2)
+      try:
+        yield
+      finally:
+        os.dup2(saved, 2)
+  finally:
+    os.close(saved)
 
 
 def to_rgb_uint8(image: np.ndarray, where: str = "image", min_side: int = MIN_SIDE,

@@ -59,6 +59,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
+  from msjax import cli
+
   try:
     _check(args)
     if args.to:
@@ -76,7 +78,15 @@ def run(args) -> int:
     print(f"msjax convert: error: needs {e.name}: pip install torch==2.13.0 safetensors", file=sys.stderr)
     return 1
   except (ValueError, FileNotFoundError) as e:
-    print(f"msjax convert: error: {e}", file=sys.stderr)
+    if cli.debug_requested(getattr(args, "verbose", False)):
+      raise
+    print(f"msjax convert: error: {cli.one_line(e)}", file=sys.stderr)
+    return 1
+  except Exception as e:  # safetensors, torch.load and zip errors of a damaged input file
+    if cli.debug_requested(getattr(args, "verbose", False)):
+      raise
+    print(f"msjax convert: error: {args.source}: cannot be read ({type(e).__name__}: {cli.one_line(e)})",
+          file=sys.stderr)
     return 1
   return 0
 

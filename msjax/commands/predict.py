@@ -13,8 +13,11 @@ Per input `<stem>` it writes into OUT (a folder input keeps its sub-folders):
                        (horizontal, default 60) centred on the image       (ply)
 
 A bad input (unreadable, truncated, not an image, smaller than one 14-pixel
-patch) gets a one-line error naming it; the others are still processed and
-the exit status is 1. A checkpoint that cannot be loaded exits with 2.
+patch, too large for --max-network-pixels, or out of memory) gets a one-line
+error naming it; the others are still processed and the exit status is 1.
+A checkpoint that cannot be loaded (missing, corrupt), a bad --anchor or
+--input-size, or an --out that is not a folder exits with 2 before any work.
+--verbose (or MSJAX_DEBUG=1) adds the traceback of an error.
 """
 
 from __future__ import annotations
@@ -22,11 +25,13 @@ from __future__ import annotations
 import argparse
 import glob
 import os
+import re
 import sys
 
 import numpy as np
 import tqdm
 
+from msjax import cli
 from msjax import imageio
 from msjax import viz
 
@@ -55,6 +60,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="average with the prediction of the mirrored image")
   parser.add_argument("--input-size", type=int, default=None,
                       help="network input side (default: the checkpoint's, else 518)")
+  parser.add_argument("--max-network-pixels", type=int, default=None,
+                      help="refuse an image whose network input has more pixels (h * w) than this "
+                           "(default 2048 * 2048): the network's memory grows with it")
   parser.add_argument("--matmul-dtype", choices=("float32", "bfloat16"), default=None,
                       help="the encoder's Dense layers on bfloat16 inputs with float32 accumulation: "
                            "faster on CPUs with AMX (default: the checkpoint's setting)")
@@ -115,24 +123,55 @@ def write_outputs(depth: np.ndarray, image: np.ndarray, base: str, formats: list
     viz.write_ply(base + ".ply", *viz.point_cloud(depth, image, camera))
 
 
+def _check_out(out: str) -> None:
+  """--out must be a folder (made now): a file there would fail every image after its network ran."""
+  if os.path.exists(out) and not os.path.isdir(out):
+    raise ValueError(f"--out {out}: exists and is not a folder")
+  try:
+    os.makedirs(out, exist_ok=True)
+  except OSError as e:
+    raise ValueError(f"--out {out}: cannot be created ({e.strerror or e})") from None
+
+
+def _file_error(path: str, error: Exception) -> str:
+  """One line for a failure on one input; the JAX runtime's errors by their status."""
+  if isinstance(error, imageio.ImageError):
+    return str(error)
+  if "RESOURCE_EXHAUSTED" in str(error) or isinstance(error, MemoryError):
+    return (f"{path}: out of memory ({cli.one_line(error)[:200]}); a smaller --input-size or a cropped "
+            "image needs less")
+  return f"{path}: {type(error).__name__}: {cli.one_line(error)}"
+
+
 def run(args: argparse.Namespace) -> int:
+  verbose = getattr(args, "verbose", False)
   try:
     formats = _parse_formats(args.format)
     intrinsics = _parse_intrinsics(args.intrinsics)
     viz.intrinsics_from_fov(1, 1, args.fov)  # validates the field of view
+    _check_out(args.out)
   except ValueError as e:
     print(f"msjax predict: {e}", file=sys.stderr)
     return 2
   # Imported here so that `--help` and argument errors do not wait for JAX.
   from msjax.inference import Predictor
+  options = dict(input_size=args.input_size, matmul_dtype=args.matmul_dtype)
+  if args.max_network_pixels is not None:
+    options["max_network_pixels"] = args.max_network_pixels
   try:
-    predictor = Predictor.from_checkpoint(args.checkpoint, input_size=args.input_size,
-                                          matmul_dtype=args.matmul_dtype)
-    anchor = args.anchor
-    predictor.anchor_mode(anchor)
+    predictor = Predictor.from_checkpoint(args.checkpoint, **options)
   except Exception as e:  # orbax, JSON and config errors alike: report, do not trace back
-    message = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-    print(f"msjax predict: cannot use checkpoint {args.checkpoint}: {message}", file=sys.stderr)
+    if cli.debug_requested(verbose):
+      raise
+    flag = "--input-size" if str(e).startswith("input_size") else None
+    where = f"{flag} {args.input_size}" if flag else f"cannot use checkpoint {args.checkpoint}"
+    print(f"msjax predict: {where}: {cli.one_line(e)}", file=sys.stderr)
+    return 2
+  anchor = args.anchor
+  try:
+    predictor.anchor_mode(anchor)
+  except ValueError as e:
+    print(f"msjax predict: --anchor {anchor}: {e}", file=sys.stderr)
     return 2
 
   items, errors = expand_inputs(args.inputs)
@@ -150,12 +189,17 @@ def run(args: argparse.Namespace) -> int:
     owners[base] = path
     try:
       image = imageio.read_image(path)
-      depth = predictor(image, anchor=anchor, flip_tta=args.flip_tta)
+      try:
+        depth = predictor(image, anchor=anchor, flip_tta=args.flip_tta)
+      except ValueError as e:  # the Predictor names the image by its index: name the file
+        raise imageio.ImageError(f"{path}: {re.sub(r'^image [0-9]+: ', '', str(e))}") from e
       write_outputs(depth, image, base, formats, intrinsics, args.fov)
       written += 1
-    except (imageio.ImageError, OSError) as e:
+    except Exception as e:  # any failure on one file (out of memory included): name it, go on
+      if cli.debug_requested(verbose):
+        raise
       # tqdm.write keeps each error on its own line above the progress bar.
-      tqdm.tqdm.write(f"error: {e}", file=sys.stderr)
+      tqdm.tqdm.write(f"error: {_file_error(path, e)}", file=sys.stderr)
       failed += 1
   print(f"msjax predict: {written} of {len(items)} images written to {args.out}"
         + (f", {failed} failed" if failed else ""), file=sys.stderr)
