@@ -38,6 +38,6 @@ def pytest_collection_modifyitems(config, items):
 
 
 @pytest.fixture(scope="session")
-def jax_cache_dir(tmp_path_factory):
+def cache_dir(tmp_path_factory):
   """One persistent JAX compilation cache for every train.py / eval.py process of the run."""
   return tmp_path_factory.getbasetemp() / "jax_compilation_cache"

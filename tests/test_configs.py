@@ -183,7 +183,7 @@ def test_eval_table_names_known_protocols_and_readers():
                                        ("ablation", "variant=no_mask,runlocal"),
                                        ("ablation", "variant=one_head,runlocal")],
                          ids=["pretrain_vitl", "finetune", "ablation_no_mask", "ablation_one_head"])
-def test_runlocal_trains_two_steps_and_evaluates(tmp_path, jax_cache_dir, name, arg):
+def test_runlocal_trains_two_steps_and_evaluates(tmp_path, cache_dir, name, arg):
   """train.py and eval.py as a user runs them, on the config argument `runlocal`."""
   from msjax.train.metrics_log import read_metrics
 
@@ -192,7 +192,7 @@ def test_runlocal_trains_two_steps_and_evaluates(tmp_path, jax_cache_dir, name, 
   assert config.model.name == full.model.name and config.loss.to_dict() == full.loss.to_dict()
   assert config.total_steps == 2 and config.data.sources[0]["name"] == "synthetic"
   workdir = tmp_path / "run"
-  status, output = training_run.run(f"{CONFIGS / name}.py:{arg}", workdir, cache_dir=jax_cache_dir)
+  status, output = training_run.run(f"{CONFIGS / name}.py:{arg}", workdir, cache_dir=cache_dir)
   assert status == 0, training_run.output_tail(output)
   records = read_metrics(str(workdir))
   assert [r["step"] for r in records if "loss" in r] == [1, 2]
@@ -202,7 +202,7 @@ def test_runlocal_trains_two_steps_and_evaluates(tmp_path, jax_cache_dir, name, 
   evaluate = [sys.executable, str(REPO / "eval.py"), f"--config={CONFIGS / 'eval.py'}:benchmark=synthetic",
               f"--checkpoint={workdir}", f"--workdir={tmp_path / 'eval'}", "--limit=1", "--input_size=28",
               "--noprogress"]
-  done = subprocess.run(evaluate, cwd=REPO, env=training_run.environment(1, jax_cache_dir),
+  done = subprocess.run(evaluate, cwd=REPO, env=training_run.environment(1, cache_dir),
                         capture_output=True, text=True, timeout=600)
   assert done.returncode == 0, training_run.output_tail(done.stdout + done.stderr)
   results = json.loads((tmp_path / "eval" / "results.json").read_text())

@@ -18,11 +18,6 @@ from msjax.train import optimizer as optimizer_lib
 from msjax.train import state as state_lib
 
 
-@pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory):
-  return tmp_path_factory.getbasetemp() / "jax_compilation_cache"
-
-
 def _metrics(workdir):
   path = os.path.join(workdir, "metrics.jsonl")
   if not os.path.exists(path):

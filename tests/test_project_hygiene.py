@@ -55,8 +55,9 @@ def _make_command(target):
 
 def test_make_test_fast_leaves_out_exactly_the_slow_tests():
   fast, full = _make_command("test-fast"), _make_command("test")
-  assert "-m" in shlex.split(fast) and "-m" not in shlex.split(full)
-  listed = subprocess.run(f"{fast} --collect-only -q", shell=True, cwd=REPO, capture_output=True, text=True,
+  fast_args, full_args = (shlex.split(command.split(" pytest ", 1)[1]) for command in (fast, full))
+  assert "not slow" in fast_args and "-m" not in full_args and "-k" not in full_args
+  listed = subprocess.run(f"{fast} --collect-only", shell=True, cwd=REPO, capture_output=True, text=True,
                           timeout=600)
   assert listed.returncode == 0, listed.stdout[-3000:] + listed.stderr[-3000:]
   ids = [line for line in listed.stdout.splitlines() if "::" in line]

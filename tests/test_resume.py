@@ -5,15 +5,9 @@ import os
 
 import numpy as np
 import orbax.checkpoint as ocp
-import pytest
 
 import training_run
 from msjax import checkpoint
-
-
-@pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory):
-  return tmp_path_factory.getbasetemp() / "jax_compilation_cache"
 
 
 def _metrics(workdir):
