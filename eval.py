@@ -14,12 +14,16 @@ resumes where it left off. `--config.key=value` overrides config fields.
 
 from __future__ import annotations
 
+import sys
+
 from absl import app
 from absl import flags
 from absl import logging
 from ml_collections import config_flags
 
+from msjax import cli
 from msjax.evaluate import runner
+from msjax.inference import Predictor
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "evaluation config file (configs/eval.py:benchmark=NAME)",
                                           lock_config=True)
@@ -35,6 +39,7 @@ _INPUT_SIZE = flags.DEFINE_integer("input_size", None,
                                    "network input side (default: the checkpoint's, else 518)")
 _LIMIT = flags.DEFINE_integer("limit", None, "evaluate only the first N images of each benchmark")
 _PROGRESS = flags.DEFINE_bool("progress", True, "show a progress bar per dataset")
+_VERBOSE = flags.DEFINE_bool("verbose", False, "show the traceback of an error (also MSJAX_DEBUG=1)")
 
 flags.mark_flags_as_required(["config", "checkpoint", "workdir"])
 
@@ -42,10 +47,38 @@ flags.mark_flags_as_required(["config", "checkpoint", "workdir"])
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  results = runner.run(_CONFIG.value, _CHECKPOINT.value, _WORKDIR.value, anchors=_ANCHORS.value,
-                       limit=_LIMIT.value, input_size=_INPUT_SIZE.value, progress=_PROGRESS.value)
+  try:
+    # Loaded first, so that a missing or corrupt checkpoint and an anchor the model
+    # lacks stop the run before any dataset is read.
+    predictor = Predictor.from_checkpoint(_CHECKPOINT.value, input_size=_INPUT_SIZE.value)
+    anchors = _checked_anchors(_ANCHORS.value, predictor)
+    results = runner.run(_CONFIG.value, _CHECKPOINT.value, _WORKDIR.value, anchors=anchors,
+                         limit=_LIMIT.value, input_size=_INPUT_SIZE.value, predictor=predictor,
+                         progress=_PROGRESS.value)
+  except Exception as error:  # orbax, JSON, config and data errors alike: one line
+    if cli.debug_requested(_VERBOSE.value):
+      raise
+    print(f"eval.py: error: {cli.one_line(error)}", file=sys.stderr)
+    return 1
   logging.info("wrote %s", _WORKDIR.value)
   print(runner.markdown_tables(results))
+  return 0
+
+
+def _checked_anchors(value, predictor: Predictor):
+  """--anchors with its keywords in lower case; metres must be an anchor of this model's
+  pool (a one_head model has none: it would silently be ignored)."""
+  if value is None:
+    return None
+  try:
+    metres = float(value)
+  except ValueError:
+    return value.strip().lower()
+  try:
+    predictor.anchor_mode(metres)
+  except ValueError as error:
+    raise ValueError(f"--anchors {value}: {error}") from None
+  return value
 
 
 if __name__ == "__main__":
