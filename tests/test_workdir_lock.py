@@ -108,7 +108,10 @@ def test_a_second_train_py_on_a_workdir_refuses_and_the_first_finishes(tmp_path,
 
 @pytest.mark.slow
 def test_resume_past_a_corrupt_step_falls_back_and_logs_each_step_once(tmp_path, cache_dir):
-  config = training_run.write_tiny_config(tmp_path)
+  # A config that declares no stop_at_step: train.py declares it for every config.
+  config = tmp_path / "undeclared_stop.py"
+  config.write_text(training_run.TINY_CONFIG.replace("  config.stop_at_step = placeholder(int)\n", ""))
+  assert "stop_at_step" not in config.read_text()
   workdir = tmp_path / "run"
   rc, out = training_run.run(config, workdir, "--config.stop_at_step=3", "--config.checkpoint_every=1",
                              "--config.keep=3", cache_dir=cache_dir)
