@@ -69,13 +69,14 @@ def _load_config(path):
 
 
 def test_consecutive_non_finite_steps_abort_with_the_last_good_state(tmp_path, cache_dir):
-  # Parameters that are NaN make every loss NaN: each step is skipped, until
-  # more than max_consecutive_bad_steps (3) in a row stop the run.
+  # Parameters at float32's largest magnitude overflow the forward pass, so every
+  # loss is NaN: each step is skipped, until more than max_consecutive_bad_steps
+  # (3) in a row stop the run. (NaN parameters themselves are refused on load.)
   model_config = models.tiny_config()
   model = models.build_model(model_config)
   shapes = jax.eval_shape(lambda key: state_lib.init_params(model, model_config, key, (28, 28)),
                           jax.random.PRNGKey(0))
-  nan_params = jax.tree.map(lambda s: np.full(s.shape, np.nan, s.dtype), shapes)
+  nan_params = jax.tree.map(lambda s: np.full(s.shape, np.finfo(np.float32).max, s.dtype), shapes)
   checkpoint.save_model(tmp_path / "nan_model", nan_params, model_config)
 
   config = training_run.write_tiny_config(tmp_path)

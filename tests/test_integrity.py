@@ -3,10 +3,13 @@ JSON item are refused with one line naming the step directory and the part,
 and the intact step beside them, by load_model, the Predictor, `msjax
 predict`, `msjax convert --to torch`, eval.py and a resuming training run."""
 
+import json
 import os
+import re
 import subprocess
 import sys
 
+import cv2
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
@@ -39,7 +42,10 @@ def _truncate(path):
 
 
 CORRUPTIONS = {
-    "flipped": (lambda step: _flip(_largest_array_file(step)), r"params: array \[.*\] does not match the checksum"),
+    # Where the flip lands in the compressed file (its layout varies from save to save),
+    # the array decodes to other values or does not decode at all.
+    "flipped": (lambda step: _flip(_largest_array_file(step)),
+                r"params: array \S+ (does not match the checksum|unreadable)"),
     "truncated": (lambda step: _truncate(_largest_array_file(step)), r"params: array .* unreadable"),
     "metadata": (lambda step: _truncate(os.path.join(step, "model_config", "metadata")),
                  r"model_config: unreadable"),
@@ -78,13 +84,11 @@ def test_load_model_and_the_predictor_refuse_a_corrupt_step(corrupt):
 def test_predict_and_convert_refuse_a_corrupt_checkpoint_in_one_line(corrupt, tmp_path, capsys):
   root, pattern = corrupt
   image = tmp_path / "image.png"
-  import cv2
   cv2.imwrite(str(image), np.full((28, 28, 3), 128, np.uint8))
   assert cli.main(["predict", "--checkpoint", str(root), "--out", str(tmp_path / "out"), str(image)]) == 2
   err = capsys.readouterr().err
   assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
-  assert pytest.approx(0) == len(os.listdir(tmp_path / "out"))
-  import re
+  assert os.listdir(tmp_path / "out") == []
   assert re.search(_expected_line(root, pattern), err), err
 
   pytest.importorskip("torch")
@@ -92,6 +96,18 @@ def test_predict_and_convert_refuse_a_corrupt_checkpoint_in_one_line(corrupt, tm
   err = capsys.readouterr().err
   assert "Traceback" not in err and re.search(_expected_line(root, pattern), err), err
   assert not (tmp_path / "m.safetensors").exists()
+
+
+def test_an_array_that_reads_back_other_values_fails_its_checksum(tmp_path):
+  params = {"a": jnp.arange(12.0).reshape(3, 4), "b": jnp.ones((5,), jnp.bfloat16)}
+  step = checkpoint.save_model(tmp_path, params, {"name": "one_head"}, step=1)
+  path = os.path.join(step, "msjax_checksums.process_0.json")
+  record = json.load(open(path))
+  record["arrays"]["params"]["['b']"]["shards"][0]["crc32"] ^= 1  # what a changed value would give
+  json.dump(record, open(path, "w"))
+  with pytest.raises(checkpoint.CorruptCheckpoint,
+                     match=r"/1/params: array \['b'\] does not match the checksum written when it was saved"):
+    checkpoint.load_model(tmp_path)
 
 
 def test_non_finite_parameters_are_refused_even_without_a_checksum_file(tmp_path):
@@ -144,7 +160,7 @@ def test_train_checkpoints_refuse_a_corrupt_step_and_set_it_aside(tmp_path):
   _flip(max((os.path.join(data, f) for f in os.listdir(data)), key=os.path.getsize))
   target = dict(params={"w": jnp.zeros((64, 32))}, opt_state={"mu": {"w": jnp.zeros((64, 32))}},
                 progress={"step": jnp.int32(0)}, data_iterator=None)
-  with pytest.raises(checkpoint.CorruptCheckpoint, match=r"/2/opt_state: array \['mu'\]\['w'\] does not match"):
+  with pytest.raises(checkpoint.CorruptCheckpoint, match=r"/2/opt_state: array \S+ (does not match|unreadable)"):
     manager.restore(2, **target)
   assert float(manager.restore(1, **target)["params"]["w"][0, 0]) == 1.0
   moved = manager.set_aside([2])
@@ -167,5 +183,4 @@ def test_eval_refuses_a_corrupt_checkpoint_in_one_line(corrupt, tmp_path):
                           env=dict(os.environ, JAX_PLATFORMS="cpu", HF_HUB_OFFLINE="1"))
   assert result.returncode == 1, result.stderr[-2000:]
   assert "Traceback" not in result.stderr
-  import re
   assert re.search(_expected_line(root, pattern), result.stderr), result.stderr[-2000:]
