@@ -1,5 +1,5 @@
 """Convs of the DPT heads' shapes, forward and gradients: XLA's, msjax's
-(msjax.models.conv) and PyTorch's, alternating in one process.
+(msjax.kernels.model.conv) and PyTorch's, alternating in one process.
 
   .venv/bin/python bench/conv_grad.py [--runs 5] [--batch 2]
 
@@ -8,7 +8,7 @@ Each side computes, for x `[B, H, W, C_in]` and a 3x3 kernel (padding 1) or a
 `conv(relu(x))`, the ViT-S DPT heads' pattern at their resolutions for a
 518x518 input; `kernel_only` rows time the kernel gradient alone, and
 `forward` rows the forward alone (PyTorch under `no_grad`). msjax's
-side is `msjax.models.conv.convolve`, what the heads run, compiled with msjax's CPU
+side is `msjax.kernels.model.conv.convolve`, what the heads run, compiled with msjax's CPU
 options (`msjax.xla_options`: convolutions XLA's own, not YNNPACK's) as the
 train step is; the `xla` side is `lax.conv_general_dilated` under XLA's defaults. PyTorch is
 eager, `torch.ops.aten.convolution_backward` for the kernel gradient alone.

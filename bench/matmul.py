@@ -2,7 +2,7 @@
 
 A square matmul (2048^3 by default) in float32, in bfloat16 returning
 bfloat16, and in bfloat16 accumulating into float32
-(`preferred_element_type=float32`, what msjax/models/matmul.py emits), jitted
+(`preferred_element_type=float32`, what msjax/kernels/model/matmul.py emits), jitted
 in JAX; PyTorch's float32 and bfloat16 matmuls beside them. All sides
 alternate, medians of `--runs`; prints one JSON object with GFLOP/s.
 

@@ -166,7 +166,7 @@ def main() -> int:
   parser.add_argument("--rounds", type=int, default=6, help="timed steps per framework")
   parser.add_argument("--remat", action="store_true", help="msjax: rematerialize each ViT block")
   parser.add_argument("--matmul-dtype", default="float32", choices=("float32", "bfloat16"),
-                      help="msjax: the encoder's Dense layers on bfloat16 inputs (msjax/models/matmul.py)")
+                      help="msjax: the encoder's Dense layers on bfloat16 inputs (msjax/kernels/model/matmul.py)")
   parser.add_argument("--out", default=None, help="also write the JSON here")
   args = parser.parse_args()
 

@@ -57,7 +57,7 @@ PARTS = (
     ("head reassemble (projects, resize layers)", r"head/(projects|resize_layers|anchor_proj)"),
     ("head layer*_rn", r"head/scratch/layer\d_rn"),
     ("head fusion blocks (refinenet)", r"head/scratch/refinenet"),
-    # The banded output layers (msjax/models/output_layers.py) run in a loop
+    # The banded output layers (msjax/kernels/model/output_layers.py) run in a loop
     # whose ops carry no module names: scratch/while.
     ("head output layers (banded)", r"head/(scratch/(output_conv|while)|mask_conv)"),
     ("head other", r"head"),

@@ -1,4 +1,4 @@
-"""msjax.models.gelu.exact_gelu: the exact GELU against a float64 NumPy
+"""msjax.kernels.model.gelu.exact_gelu: the exact GELU against a float64 NumPy
 reference and jax.nn.gelu, and the memory its gradient does not keep."""
 
 import math

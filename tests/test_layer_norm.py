@@ -1,4 +1,4 @@
-"""msjax.models.layer_norm against flax's nn.LayerNorm (values, gradients,
+"""msjax.kernels.model.layer_norm against flax's nn.LayerNorm (values, gradients,
 parameters) and a float64 NumPy reference, and the memory its gradient does
 not keep."""
 

@@ -1,4 +1,4 @@
-"""msjax.models.recompute.after: the value is x's, and the compiled program
+"""msjax.kernels.model.recompute.after: the value is x's, and the compiled program
 still reads the gradient (what it is for is tested by the planned-memory
 tests of test_attention, test_gelu and test_layer_norm)."""
 

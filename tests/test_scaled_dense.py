@@ -1,4 +1,4 @@
-"""msjax.models.scaled_dense: `(activation(a) @ kernel + bias) * gamma` against
+"""msjax.kernels.model.scaled_dense: `(activation(a) @ kernel + bias) * gamma` against
 a float64 NumPy reference, its gradients against autodiff of the unfused
 layers, and the memory its gradient does not keep."""
 
