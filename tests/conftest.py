@@ -20,6 +20,7 @@ SLOW = {
     "test_cpu_kernels.py": ("build", "compiler", "another_cpu"),
     "test_sharding.py": ("every_mesh", "device_count"),
     "test_configs.py": ("runlocal",),
+    "test_reference_without_kernels.py": ("",),
 }
 
 
