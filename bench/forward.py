@@ -10,6 +10,9 @@ Sides: `torch` (DAv2, transformers, eager), `one_head` (msjax's DAv2),
 near head for all 8 anchors, the far head for the largest); `metric_solver_bf16` and
 `auto_bf16` are those two with `matmul_dtype="bfloat16"` (the encoder's Dense
 layers on bfloat16 inputs, float32 accumulation: AMX on CPUs that have it).
+The sides without a suffix run `impl="auto"` (msjax's CPU form on a CPU);
+`*_reference` are the same programs with `impl="reference"`, the stock-Flax
+model TPUs and GPUs run, timed on the CPU for comparison.
 float32 on the default JAX device and on PyTorch's CPU. Each timed run is one forward of a fixed batch (msjax: jitted,
 compiled during warm-up, timed to `block_until_ready`; torch: `no_grad`, eval
 mode; msjax's programs are compiled with msjax's CPU options,
@@ -96,17 +99,24 @@ def flops(fn, params, x) -> float:
   return float(cost.get("flops", float("nan")))
 
 
-def msjax_programs(config, params, cpu_kernels=None):
+def reference_programs(config, params):
+  """The `*_reference` sides: msjax_programs' float32 ones with impl="reference"."""
+  return {f"{name}_reference": program for name, program in
+          msjax_programs(config, params, impl="reference").items() if not name.endswith("_bf16")}
+
+
+def msjax_programs(config, params, cpu_kernels=None, impl=None):
   """{side: (jitted fn, its params)} of msjax's sides for DAv2's `config` and
-  `params`, the CPU form's options overridden by `cpu_kernels`."""
+  `params`, the CPU form's options overridden by `cpu_kernels`, the model's
+  implementation `impl` (None: the config's, "auto")."""
   # transformers resizes position embeddings without DINOv2's offset.
-  model = build_model(dict(config, interpolate_offset=0.0, cpu_kernels=cpu_kernels))
+  model = build_model(dict(config, interpolate_offset=0.0, cpu_kernels=cpu_kernels), impl=impl)
   jit = functools.partial(jax.jit, compiler_options=xla_options.compiler_options())
   forward = jit(lambda p, x: model.apply({"params": p}, x)["depth"])
   params = jax.device_put(flax.core.freeze(params))
   solver_params, solver_config = dav2.metric_solver_from_dav2(params, config, anchors=ANCHORS)
-  solver = build_model(dict(solver_config, cpu_kernels=cpu_kernels))
-  solver_bf16 = build_model(dict(solver_config, matmul_dtype="bfloat16", cpu_kernels=cpu_kernels))
+  solver = build_model(dict(solver_config, cpu_kernels=cpu_kernels), impl=impl)
+  solver_bf16 = build_model(dict(solver_config, matmul_dtype="bfloat16", cpu_kernels=cpu_kernels), impl=impl)
   solver_params = jax.device_put(flax.core.freeze(solver_params))
   near_far = lambda out: (out["near"], out["mask_logit"], out["far"])
   return {
@@ -134,13 +144,15 @@ def main():
   parser.add_argument("--no-torch", action="store_true",
                       help="msjax sides only (the resolution and batch sweeps)")
   parser.add_argument("--sides", default="one_head,metric_solver,multi_anchor,auto,"
-                                         "metric_solver_bf16,auto_bf16",
+                                         "metric_solver_bf16,auto_bf16,one_head_reference,"
+                                         "metric_solver_reference,multi_anchor_reference,auto_reference",
                       help="comma-separated msjax sides to time")
   args = parser.parse_args()
 
   reference = transformers_model(args.encoder)
   params, config = dav2.params_from_hf(reference.state_dict(), relative=False, max_depth=20)
   programs = msjax_programs(config, params)
+  programs.update(reference_programs(config, params))
 
   images = np.random.default_rng(0).normal(size=(args.batch, args.size, args.size, 3))
   images = images.astype(np.float32)
@@ -184,6 +196,7 @@ def main():
 
   median = {name: statistics.median(t) for name, t in times.items()}
   counted = msjax_programs(config, params, dict(KernelOptions.for_cost_analysis().overrides()))
+  counted.update(reference_programs(config, params))
   flop_count = {name: flops(*counted[name], x_jax) for name in compiled}
   achieved = {name: flop_count[name] / median[name] / 1e9 for name in flop_count}
   result = {

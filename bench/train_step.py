@@ -12,7 +12,11 @@ machine load; the medians are reported. Peak memory (RSS) is measured in a
 separate process per framework, so neither counts the other's buffers.
 
   python bench/train_step.py [--size 518] [--batch 2] [--rounds 6] [--remat]
-                             [--matmul-dtype bfloat16] [--out bench/train_step.json]
+                             [--matmul-dtype bfloat16] [--with-reference] [--out bench/train_step.json]
+
+`msjax` runs the model config's default `impl="auto"` (msjax's CPU form on a
+CPU); `--with-reference` adds `msjax_reference`, the stock-Flax model TPUs and
+GPUs run, timed on the CPU beside them.
 """
 
 from __future__ import annotations
@@ -36,11 +40,11 @@ def _batch(size: int, batch: int) -> dict:
               valid=np.ones((batch, size, size), bool), index=np.arange(batch))
 
 
-def msjax_step(size: int, batch: int, remat: bool = False, matmul_dtype: str = "float32"):
+def msjax_step(size: int, batch: int, remat: bool = False, matmul_dtype: str = "float32", **model_overrides):
   """A zero-argument function that runs one msjax train step to completion."""
   import jax
 
-  train_step, state, global_batch = msjax_program(size, batch, remat, matmul_dtype)
+  train_step, state, global_batch = msjax_program(size, batch, remat, matmul_dtype, **model_overrides)
   holder = {"state": state}
 
   def run():
@@ -115,7 +119,12 @@ def torch_step(size: int, batch: int, remat: bool = False):
   return run
 
 
-BUILDERS = {"msjax": msjax_step, "torch": torch_step}
+def msjax_reference_step(size: int, batch: int, remat: bool = False, matmul_dtype: str = "float32"):
+  """msjax_step with impl="reference": the stock-Flax model TPUs and GPUs run, on the CPU."""
+  return msjax_step(size, batch, remat, matmul_dtype, impl="reference")
+
+
+BUILDERS = {"msjax": msjax_step, "torch": torch_step, "msjax_reference": msjax_reference_step}
 
 
 def peak_rss_mb() -> float:
@@ -132,7 +141,7 @@ def peak_rss_mb() -> float:
 
 
 def msjax_only(framework: str, args) -> dict:
-  return dict(matmul_dtype=args.matmul_dtype) if framework == "msjax" else {}
+  return dict(matmul_dtype=args.matmul_dtype) if framework.startswith("msjax") else {}
 
 
 def _memory_process(framework: str, size: int, batch: int, remat: bool, **kwargs) -> subprocess.Popen:
@@ -167,6 +176,8 @@ def main() -> int:
   parser.add_argument("--remat", action="store_true", help="msjax: rematerialize each ViT block")
   parser.add_argument("--matmul-dtype", default="float32", choices=("float32", "bfloat16"),
                       help="msjax: the encoder's Dense layers on bfloat16 inputs (msjax/kernels/model/matmul.py)")
+  parser.add_argument("--with-reference", action="store_true",
+                      help="also time msjax with impl='reference' (the model TPUs and GPUs run)")
   parser.add_argument("--out", default=None, help="also write the JSON here")
   args = parser.parse_args()
 
@@ -176,6 +187,8 @@ def main() -> int:
   started = time.perf_counter()
   runs, first_step_s = {}, {}
   for name, build in BUILDERS.items():
+    if name == "msjax_reference" and not args.with_reference:
+      continue
     runs[name] = build(args.size, args.batch, args.remat, **msjax_only(name, args))
     tic = time.perf_counter()
     runs[name]()  # msjax: compilation; torch: allocator warm-up
