@@ -1,10 +1,12 @@
 """Shared test set-up: the `slow` marker and the fixtures several files use.
 
 `make test` runs every test (CI's command); `make test-fast` runs
-`-m "not slow"`. A test is slow when it starts processes (train.py runs,
-multi-process training, SIGTERM and kill), compares whole models at 518
-pixels, or compiles the CPU kernels' C++. Files that carry no marker of their
-own are marked here, by file and test name, in `SLOW`.
+`-m "not slow"`. A test is slow when it starts processes (train.py, eval.py
+or CLI runs, multi-process training, SIGTERM and kill), compares whole models
+with PyTorch or transformers, checks gradients through whole models, or
+compiles the CPU kernels' C++ (the longest calls of `pytest --durations`).
+A file may mark its own tests with `@pytest.mark.slow`;
+files that do not are marked here, by file and test name, in `SLOW`.
 """
 
 import pytest
@@ -15,11 +17,17 @@ SLOW = {
     "test_faults.py": ("",),
     "test_resume.py": ("",),
     "test_demo.py": ("",),
-    "test_dav2_parity.py": ("518x518",),
-    "test_torch_model.py": ("518x518", "vits-"),
+    "test_convert_cli.py": ("",),
+    "test_dav2_parity.py": ("",),
+    "test_torch_model.py": ("matches_msjax", "auto_heads"),
+    "test_convert_dav2.py": ("metric_solver_from_dav2",),
+    "test_anchor_term.py": ("head_equals",),
     "test_cpu_kernels.py": ("build", "compiler", "another_cpu"),
     "test_sharding.py": ("every_mesh", "device_count"),
     "test_configs.py": ("runlocal",),
+    "test_eval.py": ("eval_py", "protocol_rule"),
+    "test_vit.py": ("remat",),
+    "test_train_step.py": ("validation_fuses",),
 }
 
 
