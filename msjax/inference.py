@@ -40,7 +40,16 @@ of the horizontally flipped image (`inf` where either is `inf`).
 Compilation: the network is jitted once per (batch, network input size,
 anchor mode, flip) and the resize and fusion once per image size; a fixed
 anchor is a traced index, so all anchors of the pool share one compilation,
-and predictors of the same model config share the cache.
+and predictors of the same model config and mesh share the cache.
+
+Devices: a Predictor runs on a mesh (msjax.parallel.make_mesh; default every
+local device, `('data', 'fsdp') = (n, 1)`). Each forward pass splits its images
+over every device of the mesh (a batch is padded with blank images up to a
+multiple of the mesh's size, and their depths dropped); the parameters are
+placed by training's rule (msjax.parallel.tree_shardings: replicated when
+fsdp is 1, else split over 'fsdp'), so a pod job predicts or evaluates with
+the mesh it trained on. On a multi-host mesh every process passes the same
+images and gets every depth back.
 """
 
 from __future__ import annotations
@@ -55,6 +64,7 @@ import numpy as np
 
 from msjax import checkpoint
 from msjax import models
+from msjax import parallel
 from msjax import representation
 from msjax import xla_options
 from msjax.models import layers
@@ -158,15 +168,19 @@ class _DepthFunction:
   so predictors of the same model config share one compilation cache."""
 
   def __init__(self, model, kind: str, anchors: tuple[float, ...], k: float, eps: float,
-               truncated: bool, hard_fusion: bool):
+               truncated: bool, hard_fusion: bool, mesh):
     self.model, self.kind, self.anchors = model, kind, anchors
     self.k, self.eps, self.truncated, self.hard_fusion = k, eps, truncated, hard_fusion
     # Two stages: the network compiles once per network input size (few: multiples
-    # of 14), the cheap resize and fusion once per image size.
-    options = xla_options.compiler_options()
-    self.network = jax.jit(self._network, static_argnames=("mode", "flip"), compiler_options=options)
+    # of 14), the cheap resize and fusion once per image size. Inputs arrive placed
+    # (parameters by the fsdp rule, images over the batch axes); the outputs stay
+    # split by image, so every map of the heads is local to its batch shard.
+    options = xla_options.compiler_options(xla_options.mesh_platform(mesh))
+    by_image = parallel.batch_sharding(mesh)
+    self.network = jax.jit(self._network, static_argnames=("mode", "flip"), out_shardings=by_image,
+                           compiler_options=options)
     self.depth = jax.jit(self._depth, static_argnames=("out_size", "mode", "flip", "band_rows"),
-                         compiler_options=options)
+                         out_shardings=by_image, compiler_options=options)
 
   def __call__(self, params, x, anchor_idx, *, out_size: tuple[int, int], mode: str, flip: bool,
                band_bytes: int = DEFAULT_RESIZE_BAND_BYTES):
@@ -228,9 +242,44 @@ class _DepthFunction:
                                     self.anchors, self.k, self.eps)
 
 
-# One _DepthFunction per (model config, fusion): a second Predictor of the same
-# model (another checkpoint step, a test) reuses the compiled code.
-_DEPTH_FUNCTIONS: dict[str, _DepthFunction] = {}
+# One _DepthFunction per (model config, fusion, mesh): a second Predictor of the
+# same model (another checkpoint step, a test) reuses the compiled code.
+_DEPTH_FUNCTIONS: dict[tuple, _DepthFunction] = {}
+
+
+def depth_function(model, model_config, mesh, hard_fusion: bool = True) -> _DepthFunction:
+  """The Predictor's jitted programs for a model config on `mesh`, shared by every
+  Predictor of that config and mesh.
+
+  `.network(params, x, anchor_idx, mode=..., flip=...)` is the network stage
+  (x float32 `[B, h, w, 3]` in [0, 1], B a multiple of the mesh's size;
+  mode "fixed" | "auto" | "one_head"), `.depth(...)` the resize and fusion;
+  the arguments' shardings are the caller's (parameters by
+  `parallel.tree_shardings`, images by `parallel.batch_sharding`).
+  """
+  config = dict(model_config)
+  kind = config.get("name")
+  anchors = tuple(float(a) for a in config["anchors"]) if kind == "metric_solver" else ()
+  key = (json.dumps([checkpoint.config_to_json(model_config), bool(hard_fusion)], sort_keys=True), mesh)
+  if key not in _DEPTH_FUNCTIONS:
+    _DEPTH_FUNCTIONS[key] = _DepthFunction(
+        model, kind, anchors, float(config.get("k", representation.DEFAULT_K)),
+        float(config.get("eps", representation.DEFAULT_EPS)), bool(config.get("truncated", False)),
+        bool(hard_fusion), mesh)
+  return _DEPTH_FUNCTIONS[key]
+
+
+def _place(array: np.ndarray, sharding) -> jax.Array:
+  """A host array (the same on every process) as a global array split by `sharding`."""
+  return jax.make_array_from_callback(array.shape, sharding, lambda index: array[index])
+
+
+def _fetch(array: jax.Array) -> np.ndarray:
+  """A global array's values on this host (gathered from the other processes of a multi-host mesh)."""
+  if array.is_fully_addressable:
+    return np.asarray(array)
+  from jax.experimental import multihost_utils
+  return np.asarray(multihost_utils.process_allgather(array, tiled=True))
 
 
 class Predictor:
@@ -251,17 +300,25 @@ class Predictor:
       ValueError naming the image, before any work.
     resize_band_bytes: most bytes of resized maps held at once (see the
       module docstring); only the depth itself is whole at full resolution.
+    mesh: the devices (a `jax.sharding.Mesh` with axes ('data', 'fsdp'),
+      msjax.parallel.make_mesh); default every local device, data-parallel.
+    min_size_to_shard: with fsdp > 1, arrays smaller than this stay
+      replicated (training's `mesh.min_size_to_shard`).
   """
 
   def __init__(self, model, params, model_config, *, input_size: int | None = None,
                default_anchor: float | str | None = None, hard_fusion: bool = True,
                batch_size: int = DEFAULT_BATCH_SIZE, max_network_pixels: int = DEFAULT_MAX_NETWORK_PIXELS,
-               resize_band_bytes: int = DEFAULT_RESIZE_BAND_BYTES):
+               resize_band_bytes: int = DEFAULT_RESIZE_BAND_BYTES, mesh=None, min_size_to_shard: int = 0):
     config = dict(model_config)
     self.model = model
-    # Committed to one device whatever their origin (NumPy, a checkpoint), so that
-    # every predictor of a model hits the same compiled code.
-    self.params = jax.device_put(params, jax.local_devices()[0])
+    self.mesh = parallel.make_mesh(devices=jax.local_devices()) if mesh is None else mesh
+    if tuple(self.mesh.axis_names) != parallel.MESH_AXES:
+      raise ValueError(f"mesh: axes {tuple(self.mesh.axis_names)}, expected {parallel.MESH_AXES} "
+                       f"(msjax.parallel.make_mesh)")
+    # Committed to the mesh whatever their origin (NumPy, a checkpoint), so that
+    # every predictor of a model and mesh hits the same compiled code.
+    self.params = jax.device_put(params, parallel.tree_shardings(params, self.mesh, min_size_to_shard))
     self.model_config = model_config
     self.kind = config.get("name")
     self.input_size = int(input_size or config.get("input_size") or DEFAULT_INPUT_SIZE)
@@ -289,11 +346,7 @@ class Predictor:
       self.default_anchor = None
     else:
       raise ValueError(f"model config name {self.kind!r}: expected 'metric_solver' or 'one_head'")
-    key = json.dumps([checkpoint.config_to_json(model_config), self.hard_fusion], sort_keys=True)
-    if key not in _DEPTH_FUNCTIONS:
-      _DEPTH_FUNCTIONS[key] = _DepthFunction(model, self.kind, self.anchors, self.k, self.eps,
-                                             self.truncated, self.hard_fusion)
-    self._predict = _DEPTH_FUNCTIONS[key]
+    self._predict = depth_function(model, model_config, self.mesh, self.hard_fusion)
 
   @classmethod
   def from_checkpoint(cls, directory: str, *, matmul_dtype: str | None = None, impl: str | None = None,
@@ -316,8 +369,10 @@ class Predictor:
     if name not in ("metric_solver", "one_head"):
       raise ValueError(f"{directory}: model config name {name!r} is not a depth model of msjax "
                        f"(expected 'metric_solver' or 'one_head')")
+    mesh = kwargs.get("mesh")
     try:
-      model = models.build_model(model_config)
+      # The mesh's devices decide impl="auto" (a TPU mesh: the reference model).
+      model = models.build_model(model_config, devices=None if mesh is None else mesh.devices.flat)
     except KeyError as e:
       raise ValueError(f"{directory}: the model config has no {e} entry") from None
     return cls(model, params, model_config, **kwargs)
@@ -371,9 +426,12 @@ class Predictor:
       for start in range(0, len(members), self.batch_size):
         chunk = members[start:start + self.batch_size]
         x = np.stack([preprocess(batch[i], net_size) for i in chunk])
-        idx = np.full((len(chunk) * (2 if flip_tta else 1),), max(index, 0), np.int32)
-        depth = np.asarray(self._predict(self.params, x, idx, out_size=size, mode=mode,
-                                         flip=bool(flip_tta), band_bytes=self.resize_band_bytes))
+        padded = -(-len(chunk) // self.mesh.size) * self.mesh.size  # whole images for every device
+        x = np.concatenate([x, np.zeros((padded - len(chunk), *x.shape[1:]), x.dtype)])
+        idx = np.full((padded * (2 if flip_tta else 1),), max(index, 0), np.int32)
+        by_image = parallel.batch_sharding(self.mesh)
+        depth = _fetch(self._predict(self.params, _place(x, by_image), _place(idx, by_image), out_size=size,
+                                     mode=mode, flip=bool(flip_tta), band_bytes=self.resize_band_bytes))
         for j, i in enumerate(chunk):
           outputs[i] = depth[j]
     return outputs[0] if single else outputs
