@@ -16,7 +16,8 @@ A model config is a dict / ConfigDict:
                      'full': what each ViT block keeps for the backward pass
                      (jax.checkpoint_policies; 'full' keeps only its input)
   attention          'xla' | 'cudnn' (NVIDIA GPUs): jax.nn.dot_product_attention's
-                     implementation
+                     implementation; 'blocked': msjax/models/vit.py's
+                     blocked_attention (any platform, keeps no [N, N] logits)
   impl               'auto' | 'reference' | 'cpu' (msjax/models/impl.py)
   cpu_kernels        None, or a dict overriding fields of the CPU form's options
                      (msjax/kernels/options.py's KernelOptions: which kernels run,

@@ -24,7 +24,9 @@ from msjax.models import layers
 
 PATCH = 14
 LN_EPS = 1e-6
-ATTENTION_IMPLEMENTATIONS = ("xla", "cudnn")
+ATTENTION_IMPLEMENTATIONS = ("xla", "cudnn", "blocked")
+# Query rows per step of the "blocked" attention: 1370 tokens (518 px) in 3 steps.
+ATTENTION_QUERY_CHUNK = 512
 REMAT_POLICIES = ("none", "dots_saveable", "dots_with_no_batch_dims_saveable", "full")
 
 dense_init = nn.initializers.truncated_normal(0.02)
@@ -54,19 +56,46 @@ def interpolate_pos_embed(pos_embed, grid_hw, offset: float):
   return jnp.concatenate([cls_pos, grid], axis=1)
 
 
+def blocked_attention(q, k, v, chunk: int = ATTENTION_QUERY_CHUNK):
+  """softmax(q k^T / sqrt(d)) v, `chunk` query rows at a time: `[B, N, heads, d]` each -> `[B, N, heads, d]`.
+
+  The same function as `jax.nn.dot_product_attention`'s "xla" form, which
+  holds float32 logits `[B, heads, N, N]` and keeps them for the backward
+  pass. Here each chunk's logits `[B, heads, chunk, N]` are formed, soft-maxed
+  in float32 and contracted with v; the chunk is under `jax.checkpoint`, so
+  the backward pass recomputes them from q, k, v instead of storing them: no
+  N x N array outlives its chunk. Chunks are static slices (the last may be
+  shorter), unrolled, so nothing is padded and XLA sees no loop.
+  """
+  scale = q.shape[-1] ** -0.5
+
+  @jax.checkpoint
+  def rows(q_chunk, k, v):
+    logits = jnp.einsum("bqhd,bkhd->bhqk", q_chunk, k, preferred_element_type=jnp.float32) * scale
+    probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+    return jnp.einsum("bhqk,bkhd->bqhd", probs, v)
+
+  n = q.shape[1]
+  return jnp.concatenate([rows(q[:, i:i + chunk], k, v) for i in range(0, n, chunk)], axis=1)
+
+
 def dot_product_attention(qkv, heads: int, implementation: str = "xla"):
   """Multi-head softmax attention on DINOv2's fused projection.
 
   qkv `[B, N, 3 D]`, its last axis laid out (3, heads, D / heads) as torch's
-  `qkv(x).reshape(B, N, 3, heads, D // heads)` -> `[B, N, D]`. `implementation`
-  is `jax.nn.dot_product_attention`'s: "xla" anywhere, "cudnn" on NVIDIA GPUs.
+  `qkv(x).reshape(B, N, 3, heads, D // heads)` -> `[B, N, D]`. `implementation`:
+  "xla" or "cudnn" (NVIDIA GPUs) are `jax.nn.dot_product_attention`'s;
+  "blocked" is `blocked_attention` (any platform; no N x N array kept).
   """
   if implementation not in ATTENTION_IMPLEMENTATIONS:
     raise ValueError(f"model config attention {implementation!r}: expected one of "
                      f"{ATTENTION_IMPLEMENTATIONS}")
   b, n, _ = qkv.shape
   q, k, v = (t[:, :, 0] for t in jnp.split(qkv.reshape(b, n, 3, heads, -1), 3, axis=2))
-  out = jax.nn.dot_product_attention(q, k, v, implementation=implementation)  # [B, N, heads, D / heads]
+  if implementation == "blocked":
+    out = blocked_attention(q, k, v)
+  else:
+    out = jax.nn.dot_product_attention(q, k, v, implementation=implementation)  # [B, N, heads, D / heads]
   return out.reshape(b, n, -1)
 
 
