@@ -135,18 +135,25 @@ def test_strict_keys_and_shapes(relative):
     dav2.official_from_hf({"neck.extra": np.zeros(1)})
 
 
-def test_metric_solver_from_dav2():
+@pytest.mark.parametrize("conditioning", ["add", "film"])
+def test_metric_solver_from_dav2(conditioning):
   model = hf_model(metric=True)
   one_head, config = dav2.params_from_hf(model.state_dict(), encoder=ENCODER,
                                          relative=False, max_depth=10.0)
   key = jax.random.key(3, impl="rbg")  # compiles its init faster than threefry
   params, solver_config = dav2.metric_solver_from_dav2(
-      one_head, config, init_heads_from_dav2=True, anchors=(2.0, 20.0), seed=key)
+      one_head, config, init_heads_from_dav2=True, anchors=(2.0, 20.0), seed=key,
+      anchor_conditioning=conditioning)
   assert solver_config.name == "metric_solver" and tuple(solver_config.anchors) == (2.0, 20.0)
   assert_trees_equal(params["pretrained"], one_head["pretrained"])
   for head in ("near_head", "far_head"):
     for i in range(4):
       assert not np.any(np.asarray(params[head][f"anchor_proj_{i}"]["kernel"]))
+      if conditioning == "film":  # a unit scale: FiLM starts as the identity
+        assert not np.any(np.asarray(params[head][f"anchor_scale_{i}"]["kernel"]))
+        np.testing.assert_array_equal(np.asarray(params[head][f"anchor_scale_{i}"]["bias"]), 1.0)
+      else:
+        assert f"anchor_scale_{i}" not in params[head]
   images = jnp.asarray(images_of(1))
   solver = build_model(solver_config)
   out = jax.jit(solver.apply)({"params": params}, images, jnp.array([0, 1]))
@@ -157,6 +164,7 @@ def test_metric_solver_from_dav2():
   exported = dav2.to_official_state_dict(params)
   assert exported["anchor_embedding.weight"].shape == (2, 32)
   assert exported["near_head.anchor_proj.0.weight"].shape == (32, 32)
+  assert ("near_head.anchor_scale.0.weight" in exported) == (conditioning == "film")
   assert exported["near_head.mask_conv.weight"].shape == (1, 32, 1, 1)
   assert "far_head.mask_conv.weight" not in exported
   assert "far_head.scratch.output_conv2.2.weight" in exported

@@ -111,6 +111,14 @@ def test_tiny_gradients_agree(tiny):
   assert_gradients_agree(config, params, images((42, 56), batch=2, seed=1))
 
 
+def test_tiny_film_agrees():
+  # FiLM has no anchor_term split on CPU: its A anchors run as A B maps, as in the reference.
+  config = tiny_config(anchor_conditioning="film")
+  params = random_params(config, seed=3)
+  assert_outputs_agree(config, params, images((42, 56), batch=2, seed=3))
+  assert_gradients_agree(config, params, images((42, 56), batch=2, seed=4))
+
+
 @pytest.mark.slow
 def test_vits_518_agree():
   # Two anchors keep the 518-pixel multi-anchor runs short; the tiny model covers the pool of 8.

@@ -189,6 +189,27 @@ def test_bad_configs_and_inputs(one_head_params):
     jax.eval_shape(model.apply, {"params": one_head_params}, jnp.zeros((1, 28, 28, 3)))
 
 
+@pytest.mark.parametrize("impl", ["reference", "cpu"])
+def test_film_starts_as_add(solver, images, impl):
+  """FiLM conditioning with its initial scale (a zero kernel, a unit bias) is
+  the additive conditioning, whatever the shifts: the same outputs from the
+  same other parameters (the solver's anchor projections are non-zero)."""
+  _, params, _ = solver
+  film = tiny_config(anchor_conditioning="film", impl=impl)
+  fresh = init_params(film, jax.random.key(5, impl="rbg"))
+  film_params = flax.core.unfreeze(jax.tree.map(lambda x: x, params))
+  for head in ("near_head", "far_head"):
+    for i in range(4):
+      film_params[head][f"anchor_scale_{i}"] = fresh[head][f"anchor_scale_{i}"]
+  idx = jnp.array([1, 2])
+  want = build_model(tiny_config(impl=impl)).apply({"params": params}, images, idx)
+  got = build_model(film).apply({"params": film_params}, images, idx)
+  for key in want:
+    np.testing.assert_allclose(np.asarray(got[key]), np.asarray(want[key]), rtol=1e-6, atol=1e-6)
+  with pytest.raises(ValueError, match="anchor_conditioning 'mul'"):
+    build_model(tiny_config(anchor_conditioning="mul"))
+
+
 def test_impl_and_the_older_config_keys():
   # "auto" is the CPU form on a CPU (these tests' devices), the reference elsewhere.
   cpu, = {d.platform for d in jax.devices()}

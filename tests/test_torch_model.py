@@ -168,6 +168,7 @@ def _narrow_tail():
 CONFIGS = {
     "tiny": lambda: tiny_config(),
     "tiny_hidden8": _narrow_tail,
+    "tiny_film": lambda: tiny_config(anchor_conditioning="film"),
     # Two anchors keep the 12-block run short; the tiny model covers the default pool of 8.
     "vits": lambda: model_config("metric_solver", encoder="vits", anchors=(2.0, 20.0)),
 }

@@ -96,7 +96,7 @@ def to_official_state_dict(params) -> dict[str, np.ndarray]:
 
   one_head: `pretrained.*`, `depth_head.*` (loads into DAv2's `DepthAnythingV2`);
   metric_solver: `pretrained.*`, `anchor_embedding.weight`, `near_head.*` (with
-  `anchor_proj.{i}` and `mask_conv`), `far_head.*`.
+  `anchor_proj.{i}`, FiLM's `anchor_scale.{i}` and `mask_conv`), `far_head.*`.
   """
   params = flax.core.unfreeze(params)
   if set(params) == {"params"}:
@@ -229,7 +229,7 @@ def params_from_hf(state_dict, encoder=None, relative: bool = True,
 
 def metric_solver_from_dav2(params_one_head, model_config_one_head,
                             init_heads_from_dav2: bool = False, anchors=ANCHORS,
-                            seed=0, anchor_dim: int | None = None):
+                            seed=0, anchor_dim: int | None = None, anchor_conditioning: str = "add"):
   """A Metric-Solver whose encoder is a Depth Anything V2 encoder.
 
   Heads random (`seed`: an int or a PRNG key), or both copied from the DAv2 head with
@@ -244,7 +244,8 @@ def metric_solver_from_dav2(params_one_head, model_config_one_head,
       matmul_dtype=src.get("matmul_dtype", "float32"),
       remat_policy=src.get("remat_policy") or ("full" if src.get("remat") else "none"),
       attention=src.get("attention") or "xla", impl=src.get("impl") or "auto",
-      anchors=tuple(float(a) for a in anchors), anchor_dim=anchor_dim)
+      anchors=tuple(float(a) for a in anchors), anchor_dim=anchor_dim,
+      anchor_conditioning=anchor_conditioning)
   key = jax.random.key(seed) if isinstance(seed, int) else seed
   params = flax.core.unfreeze(init_params(config, key))
   one_head = flax.core.unfreeze(params_one_head)
@@ -254,7 +255,8 @@ def metric_solver_from_dav2(params_one_head, model_config_one_head,
   params["pretrained"] = one_head["pretrained"]
   if init_heads_from_dav2:
     for head in ("near_head", "far_head"):
-      fresh = {k: v for k, v in params[head].items() if k.startswith("anchor_proj_") or k == "mask_conv"}
+      fresh = {k: v for k, v in params[head].items()
+               if k.startswith(("anchor_proj_", "anchor_scale_")) or k == "mask_conv"}
       dav2 = {k: v for k, v in params[head].items() if k not in fresh}
       _check_same_shapes(one_head["depth_head"], dav2, f"depth_head -> {head}")
       params[head] = {**jax.tree_util.tree_map(jnp.array, one_head["depth_head"]), **fresh}

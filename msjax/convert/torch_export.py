@@ -42,6 +42,7 @@ def torch_config(model_config) -> dict:
     config.update(anchors=msjax_config["anchors"], anchor_dim=msjax_config.get("anchor_dim"),
                   k=msjax_config["k"], eps=msjax_config["eps"],
                   truncated=bool(msjax_config.get("truncated", False)),
+                  anchor_conditioning=msjax_config.get("anchor_conditioning") or "add",
                   default_anchor=msjax_config.get("default_anchor"))
   else:
     config.update(relative=msjax_config["relative"], max_depth=msjax_config.get("max_depth"))

@@ -171,7 +171,7 @@ class DPTHead(nn.Module):
   """The DPT head; with `anchor_dim` it is anchor-conditioned, with `mask` it also gives a mask logit."""
 
   def __init__(self, width: int, features: int, out_channels, anchor_dim: int | None = None,
-               mask: bool = False, hidden: int = 32):
+               mask: bool = False, hidden: int = 32, film: bool = False):
     super().__init__()
     c = list(out_channels)
     self.projects = nn.ModuleList(nn.Conv2d(width, ci, 1) for ci in c)
@@ -191,6 +191,8 @@ class DPTHead(nn.Module):
         nn.Conv2d(features // 2, hidden, 3, padding=1), nn.ReLU(), nn.Conv2d(hidden, 1, 1))
     if anchor_dim is not None:
       self.anchor_proj = nn.ModuleList(nn.Linear(anchor_dim, width) for _ in c)
+      if film:  # msjax/models/conditioning.py: tokens * scale(e) + shift(e)
+        self.anchor_scale = nn.ModuleList(nn.Linear(anchor_dim, width) for _ in c)
     if mask:
       self.mask_conv = nn.Conv2d(hidden, 1, 1)
 
@@ -201,7 +203,9 @@ class DPTHead(nn.Module):
     """
     layers = []
     for i, x in enumerate(features):
-      if anchor is not None:
+      if anchor is not None and hasattr(self, "anchor_scale"):
+        x = x * self.anchor_scale[i](anchor)[:, None] + self.anchor_proj[i](anchor)[:, None]
+      elif anchor is not None:
         x = x + self.anchor_proj[i](anchor)[:, None]
       x = x.transpose(1, 2).reshape(x.shape[0], x.shape[2], *grid_hw)
       layers.append(self.resize_layers[i](self.projects[i](x)))

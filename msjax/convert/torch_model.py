@@ -14,6 +14,8 @@ Needs torch, numpy, opencv and safetensors, never jax. Parameter names are
 Depth Anything V2's (`pretrained.*` DINOv2 with fused qkv, `depth_head.*`), so
 `OneHeadTorch` also loads an official Depth Anything V2 `.pth`. Metric-Solver adds
 `anchor_embedding.weight` [A, anchor_dim], `{near,far}_head.anchor_proj.{0..3}`
+(and with `anchor_conditioning="film"` `{near,far}_head.anchor_scale.{0..3}`, the
+per-channel scale of the tokens)
 (Linear anchor_dim -> width, added to every patch token of a tapped feature)
 and `near_head.mask_conv` (1x1 conv giving the near-mask logit).
 
@@ -214,8 +216,9 @@ class MetricSolverTorch(_DepthModel):
     self.default_anchor = config.get("default_anchor") or (max(self.anchors) if self.truncated else "auto")
     anchor_dim = int(config.get("anchor_dim") or config["encoder"]["width"])
     self.anchor_embedding = nn.Embedding(len(self.anchors), anchor_dim)
-    self.near_head = self._head(anchor_dim=anchor_dim, mask=True)
-    self.far_head = self._head(anchor_dim=anchor_dim)
+    film = (config.get("anchor_conditioning") or "add") == "film"
+    self.near_head = self._head(anchor_dim=anchor_dim, mask=True, film=film)
+    self.far_head = self._head(anchor_dim=anchor_dim, film=film)
 
   def _heads(self, features, grid, anchor_idx):
     anchor = self.anchor_embedding(anchor_idx)

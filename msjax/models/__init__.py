@@ -13,6 +13,7 @@ import numpy as np
 
 from msjax import xla_options
 from msjax.models import impl as implementations
+from msjax.models.conditioning import CONDITIONINGS
 from msjax.models.dpt import HIDDEN_FEATURES
 from msjax.models.layers import normalize_images
 from msjax.models.metric_solver import MetricSolver
@@ -73,7 +74,9 @@ def build_model(model_config, impl: str | None = None, devices=None):
   implementations.modules(common["impl"])  # a missing implementation fails here, not at the first apply
   if name == "metric_solver":
     anchors = tuple(float(a) for a in config["anchors"])
-    return MetricSolver(anchors=anchors, anchor_dim=config.get("anchor_dim"), **common)
+    conditioning = _choice(config, "anchor_conditioning", "add", CONDITIONINGS)
+    return MetricSolver(anchors=anchors, anchor_dim=config.get("anchor_dim"),
+                        anchor_conditioning=conditioning, **common)
   if name == "one_head":
     relative = bool(config.get("relative", True))
     max_depth = config.get("max_depth")

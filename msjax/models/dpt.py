@@ -20,7 +20,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 from msjax.models import layers
-from msjax.models.conditioning import condition_on_anchor
+from msjax.models.conditioning import CONDITIONINGS, condition_on_anchor
 from msjax.models.vit import PATCH
 
 HIDDEN_FEATURES = 32  # DAv2's head_features_2: width of the last hidden layer
@@ -30,6 +30,21 @@ PAD1 = ((1, 1), (1, 1))
 def upsample(x, size):
   """torch's `F.interpolate(x, size, mode="bilinear", align_corners=True)`."""
   return layers.resize_bilinear(x, size, align_corners=True)
+
+
+def anchor_projections(width: int, conditioning: str, dtype):
+  """The four features' shift projections (`anchor_proj_{i}`) and, for FiLM,
+  scale projections (`anchor_scale_{i}`; None for "add"). A zero shift and a
+  unit scale at initialisation: a head loaded from DAv2 starts unconditioned."""
+  if conditioning not in CONDITIONINGS:
+    raise ValueError(f"model config anchor_conditioning {conditioning!r}: expected one of {CONDITIONINGS}")
+  shifts = [nn.Dense(width, kernel_init=nn.initializers.zeros, dtype=dtype, name=f"anchor_proj_{i}")
+            for i in range(4)]
+  if conditioning == "add":
+    return shifts, [None] * 4
+  scales = [nn.Dense(width, kernel_init=nn.initializers.zeros, bias_init=nn.initializers.ones,
+                     dtype=dtype, name=f"anchor_scale_{i}") for i in range(4)]
+  return shifts, scales
 
 
 class ResidualConvUnit(nn.Module):
@@ -106,17 +121,16 @@ class DPTHead(nn.Module):
   with_mask: bool = False
   dtype: Any = jnp.float32
   hidden_features: int = HIDDEN_FEATURES  # DAv2's 32; fewer make a small model's full-resolution tail cheaper
+  anchor_conditioning: str = "add"  # or "film" (msjax/models/conditioning.py)
 
   @nn.compact
   def __call__(self, feats, anchor_embedding=None):
     _, h, w, d = feats[0].shape
     c = self.out_channels
     if anchor_embedding is not None:
-      # Zero-initialized: a head loaded from DAv2 starts unconditioned.
-      projections = [nn.Dense(d, kernel_init=nn.initializers.zeros, dtype=self.dtype,
-                              name=f"anchor_proj_{i}") for i in range(4)]
-      feats = [condition_on_anchor(x, anchor_embedding, p).reshape(-1, h, w, d)  # [A B, h, w, D]
-               for x, p in zip(feats, projections)]
+      projections, scales = anchor_projections(d, self.anchor_conditioning, self.dtype)
+      feats = [condition_on_anchor(x, anchor_embedding, p, s).reshape(-1, h, w, d)  # [A B, h, w, D]
+               for x, p, s in zip(feats, projections, scales)]
     resize_layers = [
         nn.ConvTranspose(c[0], (4, 4), strides=(4, 4), padding="VALID", transpose_kernel=True,
                          dtype=self.dtype, name="resize_layers_0"),

@@ -41,6 +41,7 @@ class MetricSolver(nn.Module):
   attention: str = "xla"
   impl: str = "reference"  # msjax/models/impl.py
   cpu_kernels: tuple = ()  # (name, value) items: the CPU form's KernelOptions overrides
+  anchor_conditioning: str = "add"  # or "film" (msjax/models/conditioning.py)
 
   def setup(self):
     encoder, dpt_head = implementations.modules(self.impl, self.cpu_kernels)
@@ -51,7 +52,8 @@ class MetricSolver(nn.Module):
                                      self.anchor_dim or self.encoder["width"])
     head = lambda with_mask: dpt_head(self.head_features, tuple(self.head_out_channels),
                                       with_mask=with_mask, dtype=self.dtype,
-                                      hidden_features=self.head_hidden_features)
+                                      hidden_features=self.head_hidden_features,
+                                      anchor_conditioning=self.anchor_conditioning)
     self.near_head = head(True)
     self.far_head = head(False)
 

@@ -22,7 +22,8 @@ A model config is a dict / ConfigDict:
   cpu_kernels        None, or a dict overriding fields of the CPU form's options
                      (msjax/kernels/options.py's KernelOptions: which kernels run,
                      band and chunk sizes), e.g. {'winograd': False}
-metric_solver: anchors (metres), anchor_dim (None: encoder width), k, eps.
+metric_solver: anchors (metres), anchor_dim (None: encoder width), k, eps,
+  anchor_conditioning 'add' | 'film' (msjax/models/conditioning.py).
 one_head: relative (ReLU output) or max_depth (sigmoid * max_depth).
 """
 
@@ -65,7 +66,7 @@ def model_config(name: str = "metric_solver", encoder="vits", **overrides):
                 impl="auto", cpu_kernels=None)
   config.update(HEADS[encoder] if isinstance(encoder, str) else TINY_HEAD)
   if name == "metric_solver":
-    config.update(anchors=ANCHORS, anchor_dim=None, k=0.025, eps=1e-6)
+    config.update(anchors=ANCHORS, anchor_dim=None, k=0.025, eps=1e-6, anchor_conditioning="add")
   else:
     config.update(relative=True, max_depth=None)
   unknown = set(overrides) - set(config)

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from msjax.kernels.model import anchor_term, conv, output_layers, resample, residual_unit
 from msjax.kernels.options import KernelOptions
 from msjax.models.conditioning import condition_on_anchor
-from msjax.models.dpt import HIDDEN_FEATURES, PAD1
+from msjax.models.dpt import HIDDEN_FEATURES, PAD1, anchor_projections
 from msjax.models.vit import PATCH
 
 
@@ -153,10 +153,11 @@ class DPTHead(nn.Module):
   `anchor_embedding` `[B, E]`, `[A, B, E]` (A anchors at once) or None (an
   unconditioned DAv2 head). Returns dict(depth=[B, 14h, 14w] logit, and
   mask=[B, 14h, 14w] logit if `with_mask`), `[A, B, 14h, 14w]` for A anchors.
-  For A anchors the anchor's term is added to the maps after the layers
-  before the first ReLU instead of to the tokens, the same values up to
-  rounding (anchor_term.py): the image's part is computed once,
-  and the rest runs on the A B maps as one batch.
+  For A anchors and additive conditioning the anchor's term is added to the
+  maps after the layers before the first ReLU instead of to the tokens, the
+  same values up to rounding (anchor_term.py): the image's part is computed
+  once, and the rest runs on the A B maps as one batch. FiLM scales the
+  tokens, which that split does not allow: its A B maps are computed whole.
   Activations are left to the model: DAv2 relative uses ReLU, metric sigmoid.
   `options`: which of msjax's CPU kernels run (msjax/kernels/options.py).
   """
@@ -166,6 +167,7 @@ class DPTHead(nn.Module):
   dtype: Any = jnp.float32
   hidden_features: int = HIDDEN_FEATURES  # DAv2's 32; fewer make a small model's full-resolution tail cheaper
   options: KernelOptions = KernelOptions()
+  anchor_conditioning: str = "add"  # or "film" (msjax/models/conditioning.py)
 
   @nn.compact
   def __call__(self, feats, anchor_embedding=None):
@@ -181,17 +183,17 @@ class DPTHead(nn.Module):
     if anchor_embedding is None:
       maps = prefix(feats)
     else:
-      # Zero-initialized: a head loaded from DAv2 starts unconditioned.
-      projections = [nn.Dense(d, kernel_init=nn.initializers.zeros, dtype=self.dtype,
-                              name=f"anchor_proj_{i}") for i in range(4)]
-      if anchor_embedding.ndim == 3:  # the same maps, the image's part free of the anchor
+      projections, scales = anchor_projections(d, self.anchor_conditioning, self.dtype)
+      if anchor_embedding.ndim == 3 and self.anchor_conditioning == "add":
+        # The same maps, the image's part free of the anchor.
         shifts = [p(anchor_embedding) for p in projections]
         maps = prefix(feats)
         terms = anchor_term.anchor_terms(prefix, [s.reshape(-1, d) for s in shifts], (h, w),
                                          [m.shape[1:3] for m in maps], REPETITIONS)  # [A B, ...]
         maps = [(m + t.reshape(-1, *m.shape).astype(m.dtype)).reshape(t.shape) for m, t in zip(maps, terms)]
       else:
-        maps = prefix([condition_on_anchor(x, anchor_embedding, p) for x, p in zip(feats, projections)])
+        maps = prefix([condition_on_anchor(x, anchor_embedding, p, s).reshape(-1, h, w, d)  # [(A) B, h, w, D]
+                       for x, p, s in zip(feats, projections, scales)])
     mask = [conv.ConvWeights(1, (1, 1), name="mask_conv")(self.hidden_features)] if self.with_mask else []
     logits = scratch(maps, (h * PATCH, w * PATCH), mask)
     if anchor_embedding is not None:  # [A B, ...] -> [A, B, ...] for A anchors
