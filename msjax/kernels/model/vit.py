@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from msjax.models import vit
-from msjax.models.vit import LN_EPS, swiglu_hidden
+from msjax.models.vit import LN_EPS, SwiGLU, dense_init, swiglu_hidden
 from msjax.kernels.model import matmul
 from msjax.kernels.model.attention import token_attention
 from msjax.kernels.model.gelu import exact_gelu
@@ -26,12 +26,6 @@ from msjax.kernels.model.layer_norm import LayerNorm, LayerNormWeights, layer_no
 from msjax.kernels.model.scaled_dense import scaled_dense
 from msjax.kernels.options import KernelOptions
 
-dense_init = nn.initializers.truncated_normal(0.02)
-
-
-def dense(features: int, name: str, dtype, matmul_dtype):
-  return nn.Dense(features, dtype=dtype, kernel_init=dense_init,
-                  dot_general=matmul.dot_general(matmul_dtype), name=name)
 
 
 class Attention(nn.Module):
@@ -95,19 +89,6 @@ class Mlp(nn.Module):
     h = NormDense(self.hidden, self.dtype, self.matmul_dtype, name="fc1")(x, norm)
     # torch's nn.GELU is exact; applied inside fc2, whose gradient then keeps h only.
     return ScaledDense(x.shape[-1], exact_gelu, self.dtype, self.matmul_dtype, name="fc2")(h, gamma)
-
-
-class SwiGLU(nn.Module):
-  """DINOv2's SwiGLUFFNFused (vitg): w12 holds both halves, gate first."""
-  hidden: int
-  dtype: Any = jnp.float32
-  matmul_dtype: Any = None
-
-  @nn.compact
-  def __call__(self, x):
-    h = dense(2 * self.hidden, "w12", self.dtype, self.matmul_dtype)(x)
-    gate, up = jnp.split(h, 2, axis=-1)
-    return dense(x.shape[-1], "w3", self.dtype, self.matmul_dtype)(nn.silu(gate) * up)
 
 
 class LayerScale(nn.Module):
