@@ -17,14 +17,14 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from msjax.models import vit
-from msjax.models.vit import LN_EPS, SwiGLU, dense_init, swiglu_hidden
 from msjax.kernels.model import matmul
 from msjax.kernels.model.attention import token_attention
 from msjax.kernels.model.gelu import exact_gelu
 from msjax.kernels.model.layer_norm import LayerNorm, LayerNormWeights, layer_norm, layer_norm_dense
 from msjax.kernels.model.scaled_dense import scaled_dense
 from msjax.kernels.options import KernelOptions
+from msjax.models import vit
+from msjax.models.vit import LN_EPS, SwiGLU, dense_init, swiglu_hidden
 
 
 
