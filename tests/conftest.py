@@ -22,7 +22,7 @@ SLOW = {
     "test_torch_model.py": ("matches_msjax", "auto_heads"),
     "test_convert_dav2.py": ("metric_solver_from_dav2",),
     "test_anchor_term.py": ("head_equals",),
-    "test_cpu_kernels.py": ("build", "compiler", "another_cpu"),
+    "test_cpu_kernels.py": ("build", "built_once", "compiler", "another_cpu"),
     "test_sharding.py": ("every_mesh", "device_count"),
     "test_configs.py": ("runlocal",),
     "test_reference_without_kernels.py": ("",),
