@@ -327,7 +327,8 @@ def analyse_module(text: str, loop_weighted: bool = True, top: int = 5) -> dict:
 
   Returns dict(flops, transcendentals, bytes_accessed, collectives {kind: {count, bytes}},
   dot_dtypes {'bf16xbf16->f32': count}, sequential_loops [{name, trip_count, runs, op_name}],
-  most_bytes_accessed: the `top` ops that read and write the most, loops weighted).
+  most_bytes_accessed: the `top` ops that read and write the most, loops weighted,
+  all_gathers_by_layer {'forward' | 'backward': {layer: count}}: see `gather_layer`).
   """
   module = parse_module(text)
   times = multiplicities(module, loop_weighted)
@@ -337,6 +338,7 @@ def analyse_module(text: str, loop_weighted: bool = True, top: int = 5) -> dict:
   collectives: dict[str, dict] = {}
   dot_dtypes: Counter = Counter()
   loops = []
+  gathers: dict[str, Counter] = {"forward": Counter(), "backward": Counter()}
   for name, count in times.items():
     top_level = name not in inner
     for instruction in module.computations[name]:
@@ -352,6 +354,10 @@ def analyse_module(text: str, loop_weighted: bool = True, top: int = 5) -> dict:
         entry = collectives.setdefault(kind, dict(count=0, bytes=0))
         entry["count"] += int(count)
         entry["bytes"] += int(collective_bytes(module, instruction) * count)
+        if kind == "all-gather":
+          layer = gather_layer(_op_name(instruction))
+          if layer is not None:
+            gathers[layer[0]][layer[1]] += int(count)
       if instruction.opcode in ("dot", "convolution"):
         lhs, rhs = (arrays(module.shapes.get(o, ""))[0][0] for o in instruction.operands[:2])
         dot_dtypes[f"{lhs}x{rhs}->{arrays(instruction.shape)[0][0]}"] += int(count)
@@ -363,7 +369,26 @@ def analyse_module(text: str, loop_weighted: bool = True, top: int = 5) -> dict:
                    op_name=_op_name(i)) for moved, i in heaviest[:top]]
   return dict(flops=int(flops), transcendentals=int(transcendentals), bytes_accessed=int(bytes_accessed),
               collectives=collectives, dot_dtypes=dict(dot_dtypes), sequential_loops=loops,
-              most_bytes_accessed=by_bytes)
+              most_bytes_accessed=by_bytes, all_gathers_by_layer={k: dict(v) for k, v in gathers.items()})
+
+
+_WRAPPER = re.compile(r"(?:transpose|jvp|vmap|remat|checkpoint|rematted_computation|pjit|jit)\(([^()]*)\)")
+
+
+def gather_layer(op_name: str | None) -> tuple[str, str] | None:
+  """('forward' | 'backward', layer path) of an all-gather from its op_name metadata:
+  the scope of the op that consumes the gathered array, e.g.
+  'jit(train_step)/transpose(jvp(MetricSolver))/pretrained/blocks_9/mlp/fc2/dot_general'
+  -> ('backward', 'MetricSolver/pretrained/blocks_9/mlp/fc2'). XLA names a gather
+  after its first user, so a weight's gathers are counted per layer and pass."""
+  if not op_name or "/" not in op_name:
+    return None
+  backward = "transpose(" in op_name
+  path = op_name.split("/", 1)[1]
+  while _WRAPPER.search(path):
+    path = _WRAPPER.sub(r"\1", path)
+  parts = [p for p in path.split("/") if p][:-1]  # the last part is the primitive
+  return ("backward" if backward else "forward"), "/".join(parts)
 
 
 def _op_name(instruction: Instruction) -> str | None:

@@ -10,11 +10,11 @@ with the shardings of msjax/parallel.py (parameters and optimizer state by the
 fsdp rule, examples over every chip):
   train         msjax.train.step's train step (jit_train_step(train_step_fn(make_loss_fn(...)))),
                 exactly as train.py builds it
-  predict       the Predictor's network program (msjax.inference._DepthFunction._network), one anchor
+  predict       the Predictor's network program on the mesh (msjax.inference.depth_function(...).network,
+                the jit a Predictor(mesh=...) calls), one anchor
   predict_auto  the same for anchor='auto' (MetricSolver.auto_heads: every anchor's heads)
-  predict_multi MetricSolver.multi_anchor (every anchor's near, mask and far maps)
-The Predictor itself commits its parameters to one device and has no mesh, so
-its network function is jitted here with the training shardings instead.
+  predict_multi MetricSolver.multi_anchor (every anchor's near, mask and far maps), jitted here
+                with the same shardings (the Predictor does not call it)
 
 The compile runs in a child process with `--xla_dump_to`. XLA's optimized,
 partitioned HLO and its buffer assignment (one chip's program) appear in the
@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import functools
 import importlib.util
 import json
 import math
@@ -150,6 +151,16 @@ def apply_overrides(config, overrides) -> None:
 # --- the child: build, lower and compile one program ------------------------------------------
 
 
+class Lowerable:
+  """A jitted function with its static keyword arguments bound: `.lower(*args)`."""
+
+  def __init__(self, jitted, static: dict):
+    self.jitted, self.static = jitted, static
+
+  def lower(self, *args):
+    return self.jitted.lower(*args, **self.static)
+
+
 def _model_forward_flops(fn, *args) -> float:
   """Dot and convolution FLOPs in the jaxpr of fn(*args) (scans times their length)."""
   import jax
@@ -208,18 +219,21 @@ def build_program(args, config):
 
   from msjax import models, parallel
   from msjax.data import transforms
-  from msjax.inference import _DepthFunction
+  from msjax import inference
   from msjax.models.layers import normalize_images
   from msjax.train import optimizer as optimizer_lib
   from msjax.train import state as state_lib
   from msjax.train import step as step_lib
 
   mesh_sizes = parse_mesh(args.mesh)
-  mesh = parallel.make_mesh(mesh_sizes["data"], mesh_sizes["fsdp"], devices=_devices(args.topology))
+  devices = _devices(args.topology)
+  mesh = parallel.make_mesh(mesh_sizes["data"], mesh_sizes["fsdp"], devices=devices)
   height, width = transforms.crop_shape(config.data.crop_size)
   batch = args.batch
   model_config = config.model
-  model = models.build_model(model_config)
+  # The topology's devices, so model.impl="auto" resolves as it would on the pod
+  # ("reference" on TPU), not for this host's CPU.
+  model = models.build_model(model_config, devices=devices)
   min_size = int((config.get("mesh") or {}).get("min_size_to_shard", 0))
   batch_sharding = parallel.batch_sharding(mesh)
   sds = lambda shape, dtype: jax.ShapeDtypeStruct(shape, dtype, sharding=batch_sharding)
@@ -249,18 +263,15 @@ def build_program(args, config):
     fn = jax.jit(network, in_shardings=(param_shardings, batch_sharding), out_shardings=batch_sharding)
     flops = _model_forward_flops(network, params, images)
     return fn, (params, x), flops
-  pool = tuple(float(a) for a in model_config["anchors"])
-  depth_function = _DepthFunction(model, "metric_solver", pool, float(model_config.get("k", 0.025)),
-                                  float(model_config.get("eps", 1e-6)), False, True)
+  # The Predictor's own jitted network: its inputs' shardings are the ones a
+  # Predictor(mesh=mesh) gives them (parameters by the fsdp rule, images split).
+  programs = inference.depth_function(model, model_config, mesh)
   mode = "auto" if args.program == "predict_auto" else "fixed"
-  def network(params, x, anchor_idx):
-    return depth_function._network(params, x, anchor_idx, mode=mode, flip=False)
-  network.__name__ = "predictor_network"
-  fn = jax.jit(network, in_shardings=(param_shardings, batch_sharding, batch_sharding),
-               out_shardings=batch_sharding)
   idx = sds((batch,), jnp.int32)
-  flops = _model_forward_flops(network, params, images, anchor_idx)
-  return fn, (params, x, idx), flops
+  # Counted on the function it jits (a jit with compiler options cannot be traced inside another).
+  flops = _model_forward_flops(functools.partial(programs._network, mode=mode, flip=False),
+                               params, images, anchor_idx)
+  return Lowerable(programs.network, dict(mode=mode, flip=False)), (params, x, idx), flops
 
 
 def child_main(args) -> None:
@@ -271,8 +282,10 @@ def child_main(args) -> None:
   fn, abstract_args, model_flops = build_program(args, config)
   lowered = fn.lower(*abstract_args)
   module_name = str(lowered.compiler_ir().operation.attributes["sym_name"]).strip('"')
+  from msjax import models
   info = dict(module=module_name, model_flops=model_flops, lower_s=round(time.time() - started, 1),
-              dtype=str(config.model.get("dtype", "float32")))
+              dtype=str(config.model.get("dtype", "float32")),
+              impl=models.resolve_impl(config.model, devices=_devices(args.topology)))
   _write_json(os.path.join(args.out, "lowered.json"), info)
   compiled = lowered.compile()
   cost = compiled.cost_analysis()
@@ -358,7 +371,9 @@ def measure(args) -> dict:
   compiled = _read_json(os.path.join(out, "compiled.json"))
   lowered = _read_json(os.path.join(out, "lowered.json"))
   if lowered is None or (compiled is None and child.returncode not in (None, -9, 0)):
-    tail = open(log_path).read().strip().splitlines()[-1:] or ["(no output)"]
+    # The exception's own line: jax appends a note about its filtered frames after it.
+    tail = [line for line in open(log_path).read().strip().splitlines()
+            if line.strip() and not line.startswith(("For simplicity", "-----"))][-1:] or ["(no output)"]
     raise RuntimeError(f"bench/scale.py: the compile of {args.program} failed ({log_path}): {tail[0]}")
   if files == (None, None) or None in files:
     files = hlo_analysis.find_dump(dump, lowered["module"])
@@ -395,6 +410,7 @@ def summarize(args, kind, chips, mesh, lowered, compiled, files, wall_s) -> dict
   result = dict(
       topology=args.topology, mesh=mesh, chips=chips, program=args.program, config=args.config,
       overrides=list(args.set), batch=args.batch, images_per_chip=args.batch // chips, dtype=lowered["dtype"],
+      impl=lowered.get("impl"),
       compile_finished=compiled is not None, lower_s=lowered["lower_s"], wall_s=round(wall_s, 1),
       per_chip_bytes=per_chip, hbm_bytes=chip and chip["hbm_bytes"],
       fits=None if chip is None else per_chip["peak"] <= chip["hbm_bytes"],
@@ -402,7 +418,8 @@ def summarize(args, kind, chips, mesh, lowered, compiled, files, wall_s) -> dict
       bytes_accessed_per_chip=ops["bytes_accessed"], transcendentals_per_chip=ops["transcendentals"],
       collectives=ops["collectives"], dot_dtypes=ops["dot_dtypes"],
       largest_buffers=memory["largest_buffers"], sequential_loops=ops["sequential_loops"],
-      most_bytes_accessed=ops["most_bytes_accessed"])
+      most_bytes_accessed=ops["most_bytes_accessed"],
+      encoder_weight_gathers=encoder_weight_gathers(ops["all_gathers_by_layer"]))
   if compiled:
     result["xla_cost_analysis"] = compiled["cost"]
   if chip is not None:
@@ -411,6 +428,17 @@ def summarize(args, kind, chips, mesh, lowered, compiled, files, wall_s) -> dict
                   compute_s=ops["flops"] / chip["peak_flops"], memory_s=ops["bytes_accessed"] / chip["hbm_bandwidth"],
                   roofline_s=roofline, mfu_ceiling=model_flops / (chip["peak_flops"] * roofline) if roofline else None)
   return result
+
+
+def encoder_weight_gathers(by_layer: dict) -> dict:
+  """Per pass, how often the most-gathered encoder layer's weights are all-gathered
+  (`max`, the target is 1) over how many layers (`layers`) and in all (`total`)."""
+  summary = {}
+  for phase, counts in by_layer.items():
+    encoder = {layer: n for layer, n in counts.items() if "/blocks_" in layer}
+    summary[phase] = dict(max=max(encoder.values(), default=0), layers=len(encoder),
+                          total=sum(encoder.values()))
+  return summary
 
 
 def _row_args(row, index, args):

@@ -185,3 +185,26 @@ def test_async_collective_counted_once():
   assert result["collectives"] == {"all-gather": dict(count=1, bytes=16 * 8 * 4)}
   # The async-start reads x and writes its (operand, result) tuple; the wrapped op adds nothing.
   assert result["bytes_accessed"] == 4 * 8 * 4 + (4 * 8 + 16 * 8) * 4
+
+
+GATHERS_HLO = textwrap.dedent("""
+  HloModule gathers
+
+  ENTRY %main (w: f32[4,8], v: f32[2,8]) -> (f32[16,8], f32[16,8], f32[16,8], f32[8,8]) {
+    %w = f32[4,8]{1,0} parameter(0)
+    %v = f32[2,8]{1,0} parameter(1)
+    %g1 = f32[16,8]{1,0} all-gather(%w), dimensions={0}, metadata={op_name="jit(step)/jvp(Model)/encoder/blocks_0/attn/qkv/dot_general"}
+    %g2 = f32[16,8]{1,0} all-gather(%w), dimensions={0}, metadata={op_name="jit(step)/jvp(Model)/encoder/blocks_0/attn/qkv/dot_general"}
+    %g3 = f32[16,8]{1,0} all-gather(%w), dimensions={0}, metadata={op_name="jit(step)/transpose(jvp(Model))/encoder/blocks_0/attn/qkv/dot_general"}
+    %g4 = f32[8,8]{1,0} all-gather(%v), dimensions={0}, metadata={op_name="jit(step)/transpose(jvp(Model))/head/conv/conv_general_dilated"}
+    ROOT %out = (f32[16,8]{1,0}, f32[16,8]{1,0}, f32[16,8]{1,0}, f32[8,8]{1,0}) tuple(%g1, %g2, %g3, %g4)
+  }
+  """)
+
+
+def test_all_gathers_counted_per_layer_and_pass():
+  result = hlo_analysis.analyse_module(GATHERS_HLO)
+  assert result["all_gathers_by_layer"] == {
+      "forward": {"Model/encoder/blocks_0/attn/qkv": 2},
+      "backward": {"Model/encoder/blocks_0/attn/qkv": 1, "Model/head/conv": 1}}
+  assert hlo_analysis.gather_layer(None) is None

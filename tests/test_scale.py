@@ -2,6 +2,7 @@
 
 import argparse
 import importlib.util
+import json
 import os
 import sys
 import textwrap
@@ -113,3 +114,26 @@ def test_roofline_of_a_compute_bound_matmul(tmp_path):
   assert result["roofline_s"] == pytest.approx(flops / chip["peak_flops"])
   assert result["mfu_ceiling"] == pytest.approx(1.0)
   assert result["dot_dtypes"] == {"bf16xbf16->f32": 1}
+
+
+def test_encoder_weight_gathers_summarise_the_blocks_only():
+  by_layer = {"forward": {"M/enc/blocks_0/attn/qkv": 2, "M/enc/blocks_1/mlp/fc1": 1, "M/head/conv": 5},
+              "backward": {"M/enc/blocks_0/attn/qkv": 1}}
+  assert scale.encoder_weight_gathers(by_layer) == {
+      "forward": dict(max=2, layers=2, total=3), "backward": dict(max=1, layers=1, total=1)}
+
+
+@pytest.mark.slow  # compiles in a child process
+def test_predict_program_is_the_predictors_own_jit_on_cpu_devices(capsys):
+  status = scale.main(["--topology", "cpu:4", "--mesh", "data=2,fsdp=2", "--batch", "4", "--program", "predict",
+                       "--config", "configs/pretrain_vitl.py:runlocal", "--timeout", "300",
+                       "--set", "model.impl=reference"])  # the CPU form's kernels are custom calls XLA does not count
+  captured = capsys.readouterr()
+  assert status == 0, captured.err
+  result = json.loads(captured.out)
+  assert result["impl"] == "reference" and result["chips"] == 4 and result["images_per_chip"] == 1
+  assert result["compile_finished"]
+  assert result["flops_per_chip"] == pytest.approx(result["xla_cost_analysis"]["flops"], rel=1e-3)
+  # The analytic count (the jaxpr's dots and convs) and XLA's own (after its
+  # simplifications, plus elementwise work) agree to tens of percent, not exactly.
+  assert 0.5 < result["model_flops_per_chip"] / result["flops_per_chip"] < 1.5
