@@ -10,6 +10,14 @@ paper claims (docs/METHOD.md); `--anchors protocol` is each benchmark's fixed
 anchor.
 Datasets already in OUT/results.json are kept and skipped, so a stopped run
 resumes where it left off. `--config.key=value` overrides config fields.
+
+Devices: the images of each forward pass are split over a ('data', 'fsdp')
+mesh of every device of the job (`--mesh_data`, `--mesh_fsdp`; parameters by
+training's fsdp rule), `--batch_size` images at a time (default 8, or one per
+device when there are more). A pod evaluates in one job: every process runs
+eval.py with the same arguments (the process group joins as for train.py:
+Cloud TPU, SLURM, or --coordinator/--num_processes/--process_id), reads the
+same images and gets every depth back.
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ from absl import logging
 from ml_collections import config_flags
 
 from msjax import cli
+from msjax import parallel
 from msjax.evaluate import runner
 from msjax.inference import Predictor
 
@@ -40,6 +49,13 @@ _INPUT_SIZE = flags.DEFINE_integer("input_size", None,
 _LIMIT = flags.DEFINE_integer("limit", None, "evaluate only the first N images of each benchmark")
 _PROGRESS = flags.DEFINE_bool("progress", True, "show a progress bar per dataset")
 _VERBOSE = flags.DEFINE_bool("verbose", False, "show the traceback of an error (also MSJAX_DEBUG=1)")
+_MESH_DATA = flags.DEFINE_integer("mesh_data", -1, "mesh 'data' axis size (-1: the devices left by --mesh_fsdp)")
+_MESH_FSDP = flags.DEFINE_integer("mesh_fsdp", 1, "mesh 'fsdp' axis size: parameters split over it")
+_BATCH_SIZE = flags.DEFINE_integer("batch_size", None,
+                                   "images per forward pass (default: 8, or the device count when larger)")
+_COORDINATOR = flags.DEFINE_string("coordinator", None, "host:port of process 0 (manual multi-process run)")
+_NUM_PROCESSES = flags.DEFINE_integer("num_processes", None, "number of processes (manual multi-process run)")
+_PROCESS_ID = flags.DEFINE_integer("process_id", None, "this process's index in a manual multi-process run")
 
 flags.mark_flags_as_required(["config", "checkpoint", "workdir"])
 
@@ -50,7 +66,10 @@ def main(argv):
   try:
     # Loaded first, so that a missing or corrupt checkpoint and an anchor the model
     # lacks stop the run before any dataset is read.
-    predictor = Predictor.from_checkpoint(_CHECKPOINT.value, input_size=_INPUT_SIZE.value)
+    parallel.initialize_distributed(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
+    mesh = parallel.make_mesh(_MESH_DATA.value, _MESH_FSDP.value)
+    predictor = Predictor.from_checkpoint(_CHECKPOINT.value, input_size=_INPUT_SIZE.value, mesh=mesh,
+                                          batch_size=_BATCH_SIZE.value)
     anchors = _checked_anchors(_ANCHORS.value, predictor)
     results = runner.run(_CONFIG.value, _CHECKPOINT.value, _WORKDIR.value, anchors=anchors,
                          limit=_LIMIT.value, input_size=_INPUT_SIZE.value, predictor=predictor,

@@ -295,7 +295,9 @@ class Predictor:
       beat every single anchor), or the largest pool anchor for a `no_mask`
       model, which has no mask to choose by.
     hard_fusion: threshold the near mask at 0.5 (the paper's binary mask).
-    batch_size: most images per forward pass when given a list.
+    batch_size: most images per forward pass when given a list; default 8,
+      or the mesh's device count when that is larger (rounded up to a
+      multiple of it: every device gets whole images).
     max_network_pixels: the largest network input (h * w) accepted; more is a
       ValueError naming the image, before any work.
     resize_band_bytes: most bytes of resized maps held at once (see the
@@ -308,7 +310,7 @@ class Predictor:
 
   def __init__(self, model, params, model_config, *, input_size: int | None = None,
                default_anchor: float | str | None = None, hard_fusion: bool = True,
-               batch_size: int = DEFAULT_BATCH_SIZE, max_network_pixels: int = DEFAULT_MAX_NETWORK_PIXELS,
+               batch_size: int | None = None, max_network_pixels: int = DEFAULT_MAX_NETWORK_PIXELS,
                resize_band_bytes: int = DEFAULT_RESIZE_BAND_BYTES, mesh=None, min_size_to_shard: int = 0):
     config = dict(model_config)
     self.model = model
@@ -331,7 +333,10 @@ class Predictor:
                        f"({_megapixels(self.input_size ** 2)}) is more than max_network_pixels "
                        f"({_megapixels(self.max_network_pixels)}); use a smaller input size")
     self.hard_fusion = bool(hard_fusion)
-    self.batch_size = int(batch_size)
+    devices = self.mesh.size
+    self.batch_size = int(batch_size) if batch_size else -(-DEFAULT_BATCH_SIZE // devices) * devices
+    if self.batch_size < 1:
+      raise ValueError(f"batch_size {batch_size}: expected a positive number of images")
     self.k = float(config.get("k", representation.DEFAULT_K))
     self.eps = float(config.get("eps", representation.DEFAULT_EPS))
     self.truncated = bool(config.get("truncated", False))

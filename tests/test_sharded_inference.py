@@ -5,6 +5,7 @@ file as a script in a subprocess (XLA_FLAGS=--xla_force_host_platform_device_cou
 that writes every depth map to an .npz; the comparison runs here.
 """
 
+import json
 import os
 import subprocess
 import sys
@@ -100,6 +101,30 @@ def test_sharded_predictor_equals_one_device_predictor(tmp_path):
         np.testing.assert_array_equal(np.isinf(depth), sky, err_msg=key)
         np.testing.assert_allclose(depth[~sky], expected[~sky], rtol=1e-5, err_msg=key)
   assert saw_sky and saw_ground  # the inf pattern is a real test: both kinds of pixel occur
+
+
+@pytest.mark.slow  # two eval.py processes
+def test_eval_py_on_a_mesh_writes_the_one_device_results(tmp_path):
+  """eval.py over 8 CPU devices, parameters split over fsdp=2, scores what one device scores."""
+  sys.path.insert(0, HERE)
+  from inference_fixtures import INPUT_SIZE, save_tiny_checkpoint
+  save_tiny_checkpoint(tmp_path / "ckpt")
+  results = {}
+  for name, devices, mesh in (("one", 1, []), ("mesh", 8, ["--mesh_data=4", "--mesh_fsdp=2"])):
+    env = dict(os.environ, HF_HUB_OFFLINE="1", JAX_PLATFORMS="cpu",
+               XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+    run = subprocess.run(
+        [sys.executable, "eval.py", "--config=configs/eval.py:benchmark=synthetic", f"--checkpoint={tmp_path / 'ckpt'}",
+         f"--workdir={tmp_path / name}", f"--input_size={INPUT_SIZE}", "--limit=3", "--noprogress", *mesh],
+        cwd=os.path.dirname(HERE), env=env, capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stderr[-3000:]
+    results[name] = json.loads((tmp_path / name / "results.json").read_text())["datasets"]
+  assert set(results["mesh"]) == set(results["one"]) and results["one"]
+  for dataset, expected in results["one"].items():
+    got = results["mesh"][dataset]
+    assert got["images"] == expected["images"] > 0, dataset
+    for key, value in expected["metrics"].items():
+      assert np.isclose(got["metrics"][key], value, rtol=1e-5), (dataset, key)
 
 
 if __name__ == "__main__":
