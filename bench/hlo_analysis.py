@@ -154,6 +154,22 @@ def shape_bytes(shape: str) -> int:
   return int(sum(DTYPE_BYTES[dtype] * math.prod(dims) for dtype, dims in arrays(shape)))
 
 
+_LAID_OUT = re.compile(r"\b(" + "|".join(sorted(DTYPE_BYTES, key=len, reverse=True)) + r")\[([\d,]*)\](\{[^}]*\})?")
+_MEMORY_SPACE = re.compile(r"S\((\d+)\)")
+
+
+def hbm_bytes(shape: str) -> int:
+  """Bytes of a shape's arrays that live in device memory (HBM): arrays whose layout
+  names another memory space (`{...S(1)}`: TPU's on-chip memory, placed there by
+  XLA's memory-space assignment) are not HBM traffic."""
+  total = 0
+  for dtype, dims, layout in _LAID_OUT.findall(shape):
+    space = _MEMORY_SPACE.search(layout or "")
+    if space is None or space.group(1) == "0":
+      total += DTYPE_BYTES[dtype] * math.prod(int(d) for d in dims.split(",") if d)
+  return int(total)
+
+
 def _elements(shape: str) -> int:
   found = arrays(shape)
   return math.prod(found[0][1]) if found else 0
@@ -291,16 +307,50 @@ def _inner_computations(module: Module) -> set[str]:
           for key, callee in _called(i) if key == "calls"}
 
 
+_SLICES = ("slice", "dynamic-slice")
+
+
+def _async_root(module: Module, instruction: Instruction) -> str | None:
+  """The opcode an async-start wraps (the root of its called computation)."""
+  for key, callee in _called(instruction):
+    if key == "calls" and module.computations.get(callee):
+      return module.computations[callee][-1].opcode
+  return None
+
+
 def instruction_bytes(module: Module, instruction: Instruction) -> int:
-  """Operand + result bytes of a top-level op (a tuple: 8-byte pointers, as XLA counts it)."""
+  """HBM bytes a top-level op reads and writes (`hbm_bytes` of its operands and result;
+  a tuple: 8-byte pointers, as XLA counts it).
+
+  An async-start's shape is (operands, result, context): only the result is
+  written. A slice reads only what it keeps (XLA's cost analysis counts it so).
+  """
   if instruction.opcode in _FREE:
     return 0
   if instruction.opcode == "tuple":
     return 8 * len(instruction.operands)
   if instruction.opcode.endswith("-done"):
     return 0  # its -start counted the transfer
-  operand_bytes = sum(shape_bytes(module.shapes.get(name, "")) for name in instruction.operands)
-  return operand_bytes + shape_bytes(instruction.shape)
+  result = instruction.shape
+  wrapped = instruction.opcode
+  if instruction.opcode.endswith("-start") and result.startswith("("):
+    inner = result[1:_balanced(result, 0) - 1]
+    parts, depth, start = [], 0, 0
+    for i, ch in enumerate(inner):  # split the top-level tuple
+      depth += ch in "({[" and 1 or (ch in ")}]" and -1 or 0)
+      if ch == "," and depth == 0:
+        parts.append(inner[start:i])
+        start = i + 1
+    parts.append(inner[start:])
+    if len(parts) >= 2:
+      result = parts[1]  # (operands, result, context...)
+    if instruction.opcode == "async-start":
+      wrapped = _async_root(module, instruction) or wrapped
+  result_bytes = hbm_bytes(result)
+  operand_bytes = sum(hbm_bytes(module.shapes.get(name, "")) for name in instruction.operands)
+  if wrapped in _SLICES:
+    operand_bytes = min(operand_bytes, shape_bytes(result))
+  return operand_bytes + result_bytes
 
 
 def collective_kind(opcode: str) -> str | None:

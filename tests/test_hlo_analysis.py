@@ -183,8 +183,9 @@ ASYNC_HLO = textwrap.dedent("""\
 def test_async_collective_counted_once():
   result = hlo_analysis.analyse_module(ASYNC_HLO)
   assert result["collectives"] == {"all-gather": dict(count=1, bytes=16 * 8 * 4)}
-  # The async-start reads x and writes its (operand, result) tuple; the wrapped op adds nothing.
-  assert result["bytes_accessed"] == 4 * 8 * 4 + (4 * 8 + 16 * 8) * 4
+  # The async-start reads x and writes the result of its (operand, result) tuple;
+  # the wrapped op adds nothing.
+  assert result["bytes_accessed"] == 4 * 8 * 4 + 16 * 8 * 4
 
 
 GATHERS_HLO = textwrap.dedent("""
@@ -208,3 +209,33 @@ def test_all_gathers_counted_per_layer_and_pass():
       "forward": {"Model/encoder/blocks_0/attn/qkv": 2},
       "backward": {"Model/encoder/blocks_0/attn/qkv": 1, "Model/head/conv": 1}}
   assert hlo_analysis.gather_layer(None) is None
+
+
+MEMORY_SPACES_HLO = textwrap.dedent("""
+  HloModule spaces
+
+  %sliced (p: f32[64,8]) -> f32[4,8] {
+    %p = f32[64,8]{1,0} parameter(0)
+    ROOT %s = f32[4,8]{1,0} slice(%p), slice={[0:4], [0:8]}
+  }
+
+  ENTRY %main (x: f32[64,8]) -> f32[4,8] {
+    %x = f32[64,8]{1,0} parameter(0)
+    %on_chip = f32[64,8]{1,0:S(1)} copy(%x)
+    %twice = f32[64,8]{1,0} add(%on_chip, %on_chip)
+    %start = ((f32[64,8]{1,0}), f32[4,8]{1,0:S(1)}, s32[]{:S(2)}) async-start(%twice), calls=%sliced
+    %done = f32[4,8]{1,0:S(1)} async-done(%start), calls=%sliced
+    ROOT %top = f32[4,8]{1,0} slice(%x), slice={[8:12], [0:8]}
+  }
+  """)
+
+
+def test_on_chip_memory_and_slices_count_only_hbm_traffic():
+  result = hlo_analysis.analyse_module(MEMORY_SPACES_HLO)
+  full, part = 64 * 8 * 4, 4 * 8 * 4
+  copy = full  # reads x from HBM; its result lives in S(1), on chip
+  add = full  # reads the S(1) copy twice (on chip), writes [64, 8] to HBM
+  async_slice = part  # reads only the rows it keeps; its result is on chip
+  top_slice = part + part
+  assert result["bytes_accessed"] == copy + add + async_slice + top_slice
+  assert hlo_analysis.hbm_bytes("(f32[2,2]{1,0}, bf16[4]{0:S(1)}, s32[]{:S(2)})") == 16
