@@ -3,13 +3,21 @@ inference images/s for vits, vitb and vitl.
 
   .venv/bin/python bench/gpu.py [--size 518] [--train-batch 8] [--infer-batch 8]
                                 [--runs 10] [--peak-tflops auto]
+                                [--attention cudnn|xla|blocked] [--remat-policy none|dots_saveable|full]
+                                [--dtype bfloat16|float32] [--impl auto|reference]
 
 Needs an accelerator: exits with status 2 and says so on a CPU-only machine.
 The train step is `msjax.train.step` as train.py runs it (Metric-Solver loss,
-AdamW, bfloat16 compute with float32 params, remat off), jitted on a one-device
-mesh. MFU = XLA's FLOP count of the compiled step / median step time / the
-chip's dense bfloat16 peak (`--peak-tflops`; `auto` looks the device kind up
-in PEAK_BF16_TFLOPS). Inference is the one-anchor forward, bfloat16, batch
+AdamW, float32 params), jitted on a one-device mesh, with the model config
+fields `dtype`, `attention`, `remat_policy` and `impl` from the flags
+(defaults: bfloat16, "cudnn" on NVIDIA GPUs else "xla", "none", "auto", which
+is the reference model on a GPU). Two utilizations per median step time and
+the chip's dense bfloat16 peak (`--peak-tflops`; `auto` looks the device kind
+up in PEAK_BF16_TFLOPS): `mfu` from the model's FLOPs (3x the forward's dots
+and convolutions, counted from its jaxpr as bench/scale.py does) and
+`xla_flops_utilization` from XLA's count of the compiled step, which leaves
+out custom calls such as cuDNN's attention and includes recomputation.
+Inference is the one-anchor forward with the same fields, batch
 `--infer-batch`. Prints one JSON object.
 """
 
@@ -22,10 +30,15 @@ import statistics
 import sys
 import time
 
+import os
+
 import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import scale  # noqa: E402  (bench/ is not a package: the model-FLOP count)
 
 from msjax import models, parallel
 from msjax.train import optimizer as optimizer_lib
@@ -58,8 +71,8 @@ def _flops(lower) -> float:
   return float(cost.get("flops", float("nan")))
 
 
-def train_step(size: int, batch: int, runs: int) -> dict:
-  model_config = models.model_config("metric_solver", "vitl", dtype="bfloat16")
+def train_step(size: int, batch: int, runs: int, fields: dict) -> dict:
+  model_config = models.model_config("metric_solver", "vitl", **fields)
   model = models.build_model(model_config)
   optimizer, _ = optimizer_lib.make_optimizer(
       ml_collections.ConfigDict(dict(lr=5e-6, head_lr_multiplier=10.0, weight_decay=0.01)), total_steps=1000)
@@ -83,13 +96,17 @@ def train_step(size: int, batch: int, runs: int) -> dict:
 
   median, times = _median_s(run, runs)
   flops = _flops(lambda: make_step().lower(state, batch_data))
-  return dict(model="metric_solver vitl", dtype="bfloat16", size=size, batch=batch, median_step_s=median,
+  images = jnp.zeros((batch, size, size, 3), jnp.float32)
+  forward = lambda p, x, i: model.apply({"params": p}, models.normalize_images(x), i)
+  model_flops = 3 * scale._model_forward_flops(forward, state.params, images, jnp.zeros((batch,), jnp.int32))
+  return dict(model="metric_solver vitl", **fields, size=size, batch=batch, median_step_s=median,
               step_s=times, images_per_s=batch / median, tflop_per_step=flops / 1e12,
-              achieved_tflop_s=flops / median / 1e12)
+              model_tflop_per_step=model_flops / 1e12, achieved_tflop_s=flops / median / 1e12,
+              achieved_model_tflop_s=model_flops / median / 1e12)
 
 
-def inference(encoder: str, size: int, batch: int, runs: int) -> dict:
-  config = models.model_config("metric_solver", encoder, dtype="bfloat16")
+def inference(encoder: str, size: int, batch: int, runs: int, fields: dict) -> dict:
+  config = models.model_config("metric_solver", encoder, **fields)
   model = models.build_model(config)
   params = models.init_params(config, jax.random.key(0))
   images = jnp.asarray(np.random.default_rng(0).normal(size=(batch, size, size, 3)), jnp.float32)
@@ -98,7 +115,7 @@ def inference(encoder: str, size: int, batch: int, runs: int) -> dict:
   compiled = make_forward().lower(params, images, anchor_idx).compile()
   median, times = _median_s(lambda: compiled(params, images, anchor_idx).block_until_ready(), runs)
   flops = _flops(lambda: make_forward().lower(params, images, anchor_idx))
-  return dict(encoder=encoder, dtype="bfloat16", size=size, batch=batch, median_s=median, times_s=times,
+  return dict(encoder=encoder, **fields, size=size, batch=batch, median_s=median, times_s=times,
               images_per_s=batch / median, achieved_tflop_s=flops / median / 1e12)
 
 
@@ -109,6 +126,11 @@ def main() -> int:
   parser.add_argument("--infer-batch", type=int, default=8)
   parser.add_argument("--runs", type=int, default=10)
   parser.add_argument("--peak-tflops", default="auto", help="the chip's dense bf16 TFLOP/s, or 'auto'")
+  parser.add_argument("--dtype", default="bfloat16", choices=tuple(models.DTYPES))
+  parser.add_argument("--attention", default=None, choices=models.vit.ATTENTION_IMPLEMENTATIONS,
+                      help="default: cudnn on NVIDIA GPUs, else xla")
+  parser.add_argument("--remat-policy", default="none", choices=models.vit.REMAT_POLICIES)
+  parser.add_argument("--impl", default="auto", choices=("auto", "reference"))
   args = parser.parse_args()
 
   device = jax.devices()[0]
@@ -117,11 +139,15 @@ def main() -> int:
                       "reason": "not measured (no GPU available): JAX sees only the CPU"}))
     return 2
   peak = PEAK_BF16_TFLOPS.get(device.device_kind) if args.peak_tflops == "auto" else float(args.peak_tflops)
-  train = train_step(args.size, args.train_batch, args.runs)
-  train["mfu"] = train["achieved_tflop_s"] / peak if peak else None
+  fields = dict(dtype=args.dtype, attention=args.attention or ("cudnn" if device.platform == "gpu" else "xla"),
+                remat_policy=args.remat_policy, impl=args.impl)
+  train = train_step(args.size, args.train_batch, args.runs, fields)
+  train["mfu"] = train["achieved_model_tflop_s"] / peak if peak else None
+  train["xla_flops_utilization"] = train["achieved_tflop_s"] / peak if peak else None
   result = dict(benchmark="gpu", measured=True, date=datetime.date.today().isoformat(),
                 device=device.device_kind, peak_bf16_tflops=peak, jax=jax.__version__, train_step=train,
-                inference=[inference(e, args.size, args.infer_batch, args.runs) for e in ("vits", "vitb", "vitl")])
+                inference=[inference(e, args.size, args.infer_batch, args.runs, fields)
+                           for e in ("vits", "vitb", "vitl")])
   print(json.dumps(result, indent=1))
   return 0
 
