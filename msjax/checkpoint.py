@@ -14,7 +14,7 @@ subdirectory with one item per part:
 `WORKDIR/checkpoints`. `load_model` reads either, so inference and conversion
 take a model directory or a training workdir alike.
 
-Integrity: once a save has committed, each process writes
+Integrity (msjax/checksums.py): once a save has committed, each process writes
 `msjax_checksums.process_<i>.json` into the step directory: the CRC-32 of the
 bytes of every array shard it saved (and of each JSON item). Reading a step
 checks every array it restores against it and that parameters are finite, so
@@ -28,9 +28,7 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shutil
-import zlib
 from typing import Any, Mapping
 
 import grain
@@ -40,10 +38,12 @@ import numpy as np
 import orbax.checkpoint as ocp
 from absl import logging
 
+from msjax import checksums
+from msjax.checksums import CorruptCheckpoint
+
 CHECKPOINTS_SUBDIR = "checkpoints"
 # Where a resumed run moves steps that failed their check (nothing is deleted).
 CORRUPT_SUBDIR = "checkpoints_corrupt"
-CHECKSUMS_FORMAT = 1
 _ARRAY_ITEMS = ("params", "opt_state", "progress")
 
 _JSON_ITEMS = ("model_config", "config")
@@ -98,160 +98,6 @@ def _is_step_directory(directory: str) -> bool:
   return os.path.basename(directory).isdigit() and os.path.isfile(metadata)
 
 
-class CorruptCheckpoint(ValueError):
-  """A checkpoint step whose files do not hold what was saved; the message is one
-  line naming the step directory and the part (array or JSON item)."""
-
-
-def _checksums_path(step_dir: str, process: int) -> str:
-  return os.path.join(step_dir, f"msjax_checksums.process_{process}.json")
-
-
-def _crc32(array: np.ndarray) -> int:
-  array = np.ascontiguousarray(array)
-  return zlib.crc32(array.reshape(-1).view(np.uint8)) if array.size else 0
-
-
-def _index(index: tuple, shape: tuple) -> tuple[tuple[int, int], ...]:
-  """A shard's index (slices) as ((start, stop), ...) over the array's shape."""
-  return tuple(slice_.indices(dim)[:2] for slice_, dim in zip(index, shape))
-
-
-def _local_shards(leaf) -> list[tuple[tuple, Any]]:
-  """(index, data) of the shards this process holds, one per distinct index."""
-  if isinstance(leaf, jax.Array):
-    return [(_index(s.index, leaf.shape), s.data) for s in leaf.addressable_shards if s.replica_id == 0]
-  array = np.asarray(leaf)
-  return [(tuple((0, d) for d in array.shape), array)]
-
-
-def array_checksums(tree: Any) -> dict:
-  """{leaf path: dict(shape, dtype, shards=[dict(index, crc32)])} of this process's shards."""
-  entries = {}
-  for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
-    shape, dtype = tuple(np.shape(leaf)), str(leaf.dtype if hasattr(leaf, "dtype") else np.asarray(leaf).dtype)
-    shards = [dict(index=[list(i) for i in index], crc32=_crc32(np.asarray(data)))
-              for index, data in _local_shards(leaf)]
-    entries[jax.tree_util.keystr(path)] = dict(shape=list(shape), dtype=dtype, shards=shards)
-  return entries
-
-
-def _json_checksum(data: Any) -> int:
-  return zlib.crc32(json.dumps(data, sort_keys=True).encode())
-
-
-def checksums_of(arrays: Mapping[str, Any], json_items: Mapping[str, Any]) -> dict:
-  """The checksum record of one save: array items (pytrees) and JSON items (plain data)."""
-  return dict(format=CHECKSUMS_FORMAT, process=jax.process_index(),
-              arrays={name: array_checksums(tree) for name, tree in arrays.items()},
-              json={name: _json_checksum(data) for name, data in json_items.items()})
-
-
-def write_checksums(step_dir: str, record: dict) -> None:
-  """Writes this process's checksum file into a committed step directory (atomically)."""
-  path = _checksums_path(step_dir, record["process"])
-  with open(path + ".tmp", "w") as f:
-    json.dump(record, f)
-  os.replace(path + ".tmp", path)
-
-
-def read_checksums(step_dir: str) -> dict | None:
-  """Every process's checksum files of a step merged, or None where there are none."""
-  names = sorted(n for n in os.listdir(step_dir) if re.fullmatch(r"msjax_checksums\.process_\d+\.json", n))
-  if not names:
-    return None
-  merged = dict(arrays={}, json={})
-  for name in names:
-    path = os.path.join(step_dir, name)
-    try:
-      with open(path) as f:
-        record = json.load(f)
-    except (OSError, ValueError) as e:
-      raise CorruptCheckpoint(f"{path}: checksum file unreadable ({_first_line(e)})") from None
-    for item, entries in record.get("arrays", {}).items():
-      for key, entry in entries.items():
-        known = merged["arrays"].setdefault(item, {}).setdefault(key, dict(entry, shards=[]))
-        known["shards"] += entry["shards"]
-    merged["json"].update(record.get("json", {}))
-  return merged
-
-
-def _first_line(error: BaseException) -> str:
-  text = str(error).strip()
-  return text.splitlines()[0] if text else type(error).__name__
-
-
-def verify_arrays(step_dir: str, item: str, tree: Any, checksums: dict | None,
-                  check_finite: bool) -> None:
-  """Raises CorruptCheckpoint unless every array of a restored item matches its checksums
-  (the shards this process can see) and, with `check_finite`, holds no NaN or inf."""
-  entries = None if checksums is None else checksums["arrays"].get(item)
-  if checksums is not None and entries is None:
-    raise CorruptCheckpoint(f"{step_dir}: the checksum file lists no {item!r}")
-  where = os.path.join(step_dir, item)
-  for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
-    key = jax.tree_util.keystr(path)
-    local = {index: data for index, data in _local_shards(leaf)}
-    full = None
-    if not isinstance(leaf, jax.Array) or leaf.is_fully_addressable:
-      full = np.asarray(leaf)
-    entry = None if entries is None else entries.get(key)
-    if entries is not None and entry is None:
-      raise CorruptCheckpoint(f"{where}: array {key} is not in the checksum file")
-    if entry is not None and tuple(entry["shape"]) != tuple(np.shape(leaf)):
-      raise CorruptCheckpoint(f"{where}: array {key} has shape {tuple(np.shape(leaf))}, "
-                              f"{tuple(entry['shape'])} when saved")
-    for shard in entry["shards"] if entry is not None else ():
-      index = tuple(tuple(i) for i in shard["index"])
-      if index in local:
-        data = np.asarray(local[index])
-      elif full is not None:
-        data = full[tuple(slice(a, b) for a, b in index)]
-      else:
-        continue  # held by another process, which checks it
-      if _crc32(data) != shard["crc32"]:
-        raise CorruptCheckpoint(f"{where}: array {key} does not match the checksum written when it was "
-                                "saved (a corrupt file)")
-    if check_finite and jax.dtypes.issubdtype(full.dtype if full is not None else leaf.dtype, np.inexact):
-      parts = [full] if full is not None else [np.asarray(d) for d in local.values()]
-      if not all(np.isfinite(p).all() for p in parts):
-        raise CorruptCheckpoint(f"{where}: array {key} holds NaN or inf values")
-
-
-def verify_json(step_dir: str, item: str, data: Any, checksums: dict | None) -> None:
-  if checksums is None or item not in checksums["json"]:
-    return
-  if _json_checksum(data) != checksums["json"][item]:
-    raise CorruptCheckpoint(f"{os.path.join(step_dir, item)}: does not match the checksum written when it "
-                            "was saved (a corrupt file)")
-
-
-def _read_error(step_dir: str, item: str, error: BaseException) -> CorruptCheckpoint:
-  """A restore failure as one line: the item, the array when orbax's cause names it, the cause."""
-  causes, e = [], error
-  while e is not None and len(causes) < 10:
-    causes.append(e)
-    e = e.__cause__ or e.__context__
-  text = " ".join(str(c) for c in causes)
-  array = re.search(r'Error reading "([^"/]+)/', text)
-  innermost = _first_line(causes[-1])
-  what = f"array {array.group(1)}" if array else "unreadable"
-  if array:
-    what += " unreadable"
-  return CorruptCheckpoint(f"{os.path.join(step_dir, item)}: {what} ({innermost[:300]})")
-
-
-def agree_across_processes(message: str | None, step_dir: str) -> str | None:
-  """Every process's verdict on a step, so all of them fall back (or fail) together."""
-  if jax.process_count() == 1:
-    return message
-  from jax.experimental import multihost_utils
-  bad = multihost_utils.process_allgather(np.int32(message is not None))
-  if message is None and np.any(bad):
-    return f"{step_dir}: another process found this step corrupt (see its log)"
-  return message
-
-
 def save_model(directory: str, params: Any, model_config: Any, step: int = 0) -> str:
   """Writes `params` and `model_config` as a self-describing checkpoint; returns the step path.
 
@@ -271,7 +117,7 @@ def save_model(directory: str, params: Any, model_config: Any, step: int = 0) ->
         force=True,
     )
   step_dir = os.path.join(directory, str(int(step)))
-  write_checksums(step_dir, checksums_of({"params": params}, {"model_config": model_json}))
+  checksums.write_checksums(step_dir, checksums.checksums_of({"params": params}, {"model_config": model_json}))
   return step_dir
 
 
@@ -310,15 +156,15 @@ def load_model(directory: str, step: int | None = None,
 
 def _load_model_step(manager, step: int, sharding: Any) -> tuple[Any, ml_collections.ConfigDict]:
   step_dir = os.path.join(str(manager.directory), str(step))
-  checksums = read_checksums(step_dir)
-  if checksums is None:
+  record = checksums.read_checksums(step_dir)
+  if record is None:
     logging.warning("%s: no checksum file (saved by an older msjax, or the job stopped right after "
                     "saving): parameters checked for finiteness only", step_dir)
   model_config = _restore_item(manager, step, "model_config", ocp.args.JsonRestore())
-  verify_json(step_dir, "model_config", model_config, checksums)
+  checksums.verify_json(step_dir, "model_config", model_config, record)
   target = _abstract_like_metadata(manager, step, "params", sharding)
   params = _restore_item(manager, step, "params", ocp.args.StandardRestore(target))
-  verify_arrays(step_dir, "params", params, checksums, check_finite=True)
+  checksums.verify_arrays(step_dir, "params", params, record, check_finite=True)
   return params, config_from_json(model_config)
 
 
@@ -337,7 +183,7 @@ def _restore_item(manager, step: int, item: str, args) -> Any:
   except CorruptCheckpoint:
     raise
   except Exception as error:  # tensorstore, JSON and orbax errors alike
-    raise _read_error(os.path.join(str(manager.directory), str(step)), item, error) from error
+    raise checksums.read_error(os.path.join(str(manager.directory), str(step)), item, error) from error
 
 
 def _abstract_like_metadata(manager, step: int, item: str, sharding: Any) -> Any:
@@ -345,7 +191,7 @@ def _abstract_like_metadata(manager, step: int, item: str, sharding: Any) -> Any
   try:
     metadata = manager.item_metadata(step)[item]
   except Exception as error:  # a truncated _METADATA file
-    raise _read_error(os.path.join(str(manager.directory), str(step)), item, error) from error
+    raise checksums.read_error(os.path.join(str(manager.directory), str(step)), item, error) from error
   if metadata is None:
     raise FileNotFoundError(f"{manager.directory}/{step}: checkpoint has no {item!r}")
   return jax.tree.map(lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding), metadata)
@@ -409,25 +255,25 @@ class TrainCheckpoints:
     if data_iterator is not None:
       items["data"] = grain.checkpoint.CheckpointSave(data_iterator)
     metrics = None if metrics is None else {k: float(v) for k, v in metrics.items()}
-    checksums = checksums_of(dict(params=params, opt_state=opt_state, progress=progress),
-                             dict(config=config_json, model_config=model_json))
+    record = checksums.checksums_of(dict(params=params, opt_state=opt_state, progress=progress),
+                                    dict(config=config_json, model_config=model_json))
     self._manager.save(int(step), args=ocp.args.Composite(**items), metrics=metrics, force=True)
-    self._pending_checksums = (int(step), checksums)
+    self._pending_checksums = (int(step), record)
 
   def _write_pending_checksums(self) -> None:
     if self._pending_checksums is None:
       return
     self._manager.wait_until_finished()
-    step, checksums = self._pending_checksums
+    step, record = self._pending_checksums
     self._pending_checksums = None
     if step in self._manager.all_steps():
-      write_checksums(self.step_dir(step), checksums)
+      checksums.write_checksums(self.step_dir(step), record)
 
   def saved_config(self, step: int) -> dict:
     """The training config saved at `step` (JSON data); CorruptCheckpoint when it does not read back."""
     step_dir = self.step_dir(step)
     config = _restore_item(self._manager, int(step), "config", ocp.args.JsonRestore())
-    verify_json(step_dir, "config", config, read_checksums(step_dir))
+    checksums.verify_json(step_dir, "config", config, checksums.read_checksums(step_dir))
     return config
 
   def restore(self, step: int, *, params, opt_state, progress, data_iterator) -> dict:
@@ -441,18 +287,18 @@ class TrainCheckpoints:
     step, step_dir = int(step), self.step_dir(step)
     message, restored = None, {}
     try:
-      checksums = read_checksums(step_dir)
-      if checksums is None:
+      record = checksums.read_checksums(step_dir)
+      if record is None:
         logging.warning("%s: no checksum file (saved by an older msjax, or the job stopped right after "
                         "saving): parameters checked for finiteness only", step_dir)
       for item, tree in dict(params=params, opt_state=opt_state, progress=progress).items():
         restored[item] = _restore_item(self._manager, step, item, ocp.args.StandardRestore(_abstract(tree)))
-        verify_arrays(step_dir, item, restored[item], checksums, check_finite=item == "params")
+        checksums.verify_arrays(step_dir, item, restored[item], record, check_finite=item == "params")
       restored["config"] = _restore_item(self._manager, step, "config", ocp.args.JsonRestore())
-      verify_json(step_dir, "config", restored["config"], checksums)
+      checksums.verify_json(step_dir, "config", restored["config"], record)
     except CorruptCheckpoint as error:
       message = str(error)
-    message = agree_across_processes(message, step_dir)
+    message = checksums.agree_across_processes(message, step_dir)
     if message is not None:
       raise CorruptCheckpoint(message)
     if data_iterator is not None:

@@ -15,7 +15,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from msjax import checkpoint, cli
+from msjax import checkpoint, checksums, cli
 from msjax.inference import Predictor
 from inference_fixtures import INPUT_SIZE, save_tiny_checkpoint
 
@@ -134,7 +134,7 @@ checkpoint.save_model({str(tmp_path)!r}, params, {{'name': 'one_head'}}, step=3)
 """
   env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
   subprocess.run([sys.executable, "-c", script], check=True, env=env, timeout=300)
-  record = checkpoint.read_checksums(str(tmp_path / "3"))
+  record = checksums.read_checksums(str(tmp_path / "3"))
   shards = record["arrays"]["params"]["['kernel']"]["shards"]
   assert sorted(s["index"] for s in shards) == [[[0, 4], [0, 6]], [[4, 8], [0, 6]]]
   params, _ = checkpoint.load_model(tmp_path)
