@@ -67,7 +67,11 @@ def get_config(arg=None):
   # Unset: every parameter of init_from (encoder, heads and anchor table).
   config.init_params = placeholder(tuple)
 
-  config.model = model_config("metric_solver", arg.encoder)
+  # bfloat16 compute (parameters, AdamW state and losses stay float32); attention that keeps
+  # no [B, heads, N, N] logits, and no remat: docs/SCALING.md's measurements chose them
+  # (on NVIDIA GPUs --config.model.attention=cudnn is the fused kernel).
+  config.model = model_config("metric_solver", arg.encoder, dtype="bfloat16", attention="blocked",
+                              remat_policy="none")
   config.loss = dict(weights=(1.0, 1.0, 0.05), truncated=False)
   config.data = common.data(common.mixture_by_size({name: TRAIN_IMAGES[name] for name in names},
                                                    {name: splits[name][0] for name in names}))

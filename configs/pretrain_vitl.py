@@ -31,7 +31,11 @@ def get_config(arg=None):
   config.init_from = arg.init
   config.init_params = ("pretrained",)  # the encoder; heads and anchors start random, as in the paper
 
-  config.model = model_config("metric_solver", arg.encoder)
+  # bfloat16 compute (parameters, AdamW state and losses stay float32); attention that keeps
+  # no [B, heads, N, N] logits, and no remat: docs/SCALING.md's measurements chose them
+  # (on NVIDIA GPUs --config.model.attention=cudnn is the fused kernel).
+  config.model = model_config("metric_solver", arg.encoder, dtype="bfloat16", attention="blocked",
+                              remat_policy="none")
   config.loss = dict(weights=(1.0, 1.0, 0.05), truncated=False)
   config.data = common.data(pretrain_mixture.sources(arg.data))
   config.optimizer = common.finetune_optimizer()

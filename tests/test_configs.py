@@ -78,7 +78,9 @@ def _plain(config) -> dict:
 
 def test_finetune_nyu_alone_equals_the_former_finetune_nyu_config_key_by_key():
   got = _plain(load("finetune", "datasets=nyu"))
-  assert got.pop("model") == _plain(model_config("metric_solver", "vitl"))
+  # The model as then, with the pod settings docs/SCALING.md chose since.
+  assert got.pop("model") == _plain(model_config("metric_solver", "vitl", dtype="bfloat16", attention="blocked",
+                                                 remat_policy="none"))
   assert sorted(got) == sorted(FINETUNE_NYU)
   for key, want in FINETUNE_NYU.items():
     assert got[key] == want, key
