@@ -294,9 +294,34 @@ def instruction_flops(module: Module, instruction: Instruction) -> tuple[int, in
   if op in ("all-reduce", "all-reduce-start", "reduce-scatter"):
     return _elements(instruction.shape) * _reducer_flops(module, instruction), 0
   if op == "reduce-window":
-    size = math.prod(int(s) for s in _window(instruction.attrs).get("size", ["1"]))
-    return _elements(instruction.shape) * size * _reducer_flops(module, instruction), 0
+    return reduce_window_flops(module, instruction) * _reducer_flops(module, instruction), 0
   return 0, 0
+
+
+def reduce_window_flops(module: Module, instruction: Instruction) -> int:
+  """Reductions in a reduce-window: output elements times the window, by XLA's rule,
+  except along a dim whose window spans the whole padded row (size 2n-1, n-1 padding
+  each side, stride 1). That is how XLA on TPU writes `broadcast(reduce(x))` (the
+  softmax's max and sum): each row is reduced once and broadcast, n per row, not
+  the n^2 of XLA's own count, which would make such a program look compute-bound.
+  """
+  window = _window(instruction.attrs)
+  sizes = [int(v) for v in window.get("size", [])]
+  pads = window.get("pad", ["0_0"] * len(sizes))
+  strides = [int(v) for v in window.get("stride", ["1"] * len(sizes))]
+  found = arrays(module.shapes.get(instruction.operands[0], "")) if instruction.operands else []
+  dims = found[0][1] if found else ()
+  per_output = 1
+  broadcast_rows = False
+  for axis, size in enumerate(sizes):
+    n = dims[axis] if axis < len(dims) else 0
+    if n > 1 and size == 2 * n - 1 and pads[axis] == f"{n - 1}_{n - 1}" and strides[axis] == 1:
+      broadcast_rows = True
+    else:
+      per_output *= size
+  if broadcast_rows:
+    return _elements(module.shapes.get(instruction.operands[0], "")) * per_output
+  return _elements(instruction.shape) * per_output
 
 
 def _inner_computations(module: Module) -> set[str]:

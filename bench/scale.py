@@ -65,19 +65,27 @@ CHIPS = {
     "v6e": dict(device_kind="TPU v6 lite", peak_flops=918e12, hbm_bandwidth=1640e9, hbm_bytes=32 * 2 ** 30),
 }
 
-# docs/SCALING.md's tables: (topology, mesh, config, batch, program, overrides).
+# docs/SCALING.md's tables: (topology, mesh, config, batch, program, overrides). The pod
+# configs compute in bfloat16 with attention="blocked"; each row names what it measures.
 VITL = "configs/pretrain_vitl.py"
 VITS = "configs/pretrain_vitl.py:encoder=vits"
-BF16 = ("model.dtype=bfloat16",)
+VITG = "configs/pretrain_vitl.py:encoder=vitg"
+F32 = ("model.dtype=float32", "model.attention=xla")
+BF16_XLA = ("model.dtype=bfloat16", "model.attention=xla")
+BF16 = ("model.dtype=bfloat16", "model.attention=blocked")
 SUITE = [
-    ("v5e:2x2", "data=4,fsdp=1", VITS, 16, "train", ()),
+    ("v5e:2x2", "data=4,fsdp=1", VITS, 16, "train", F32),
     ("v5e:2x2", "data=4,fsdp=1", VITS, 16, "train", BF16),
-    ("v5e:16x16", "data=64,fsdp=4", VITL, 1024, "train", ()),
+    ("v5e:16x16", "data=64,fsdp=4", VITL, 1024, "train", BF16_XLA),
     ("v5e:16x16", "data=64,fsdp=4", VITL, 1024, "train", BF16),
-    ("v5p:4x4x4", "data=16,fsdp=4", VITL, 512, "train", ()),
+    ("v5e:16x16", "data=64,fsdp=4", VITL, 1024, "train", BF16 + ("model.remat_policy=dots_saveable",)),
+    ("v5e:16x16", "data=64,fsdp=4", VITL, 1024, "train", BF16_XLA + ("model.remat_policy=full",)),
+    ("v5p:4x4x4", "data=16,fsdp=4", VITL, 512, "train", BF16_XLA),
     ("v5p:4x4x4", "data=16,fsdp=4", VITL, 512, "train", BF16),
-    ("v5e:16x16", "data=64,fsdp=4", VITL, 2048, "predict", ()),
-    ("v5e:16x16", "data=64,fsdp=4", VITL, 2048, "predict_auto", ()),
+    ("v5p:4x4x4", "data=1,fsdp=64", VITG, 512, "train", BF16),
+    ("v5e:16x16", "data=64,fsdp=4", VITL, 2048, "predict", BF16),
+    ("v5e:16x16", "data=64,fsdp=4", VITL, 2048, "predict_auto", BF16),
+    ("v5e:16x16", "data=64,fsdp=4", VITL, 1024, "predict_multi", BF16),
 ]
 
 LIBTPU_MISSING = ("bench/scale.py: libtpu is not installed in this Python ({python}); it is what compiles "

@@ -239,3 +239,29 @@ def test_on_chip_memory_and_slices_count_only_hbm_traffic():
   top_slice = part + part
   assert result["bytes_accessed"] == copy + add + async_slice + top_slice
   assert hlo_analysis.hbm_bytes("(f32[2,2]{1,0}, bf16[4]{0:S(1)}, s32[]{:S(2)})") == 16
+
+
+ROW_BROADCAST_HLO = textwrap.dedent("""
+  HloModule rows
+
+  %max (a: f32[], b: f32[]) -> f32[] {
+    %a = f32[] parameter(0)
+    %b = f32[] parameter(1)
+    ROOT %m = f32[] maximum(%a, %b)
+  }
+
+  ENTRY %main (x: f32[4,100]) -> (f32[4,100], f32[4,50]) {
+    %x = f32[4,100]{1,0} parameter(0)
+    %init = f32[] constant(-inf)
+    %row_max = f32[4,100]{1,0} reduce-window(%x, %init), window={size=1x199 pad=0_0x99_99}, to_apply=%max
+    %pairs = f32[4,50]{1,0} reduce-window(%x, %init), window={size=1x2 stride=1x2}, to_apply=%max
+    ROOT %out = (f32[4,100]{1,0}, f32[4,50]{1,0}) tuple(%row_max, %pairs)
+  }
+  """)
+
+
+def test_reduce_window_that_broadcasts_a_row_reduction_costs_one_pass():
+  result = hlo_analysis.analyse_module(ROW_BROADCAST_HLO)
+  # The whole-row window: 400 inputs reduced once (XLA's own rule would say 400 * 199);
+  # pairs: 200 outputs of a 2-wide window, by XLA's rule.
+  assert result["flops"] == 4 * 100 + 4 * 50 * 2
