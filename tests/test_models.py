@@ -184,9 +184,11 @@ def test_bad_configs_and_inputs(one_head_params):
     build_model(tiny_config("one_head", attention="flash"))
   with pytest.raises(ValueError, match="remat_policy 'some'"):
     build_model(tiny_config("one_head", remat_policy="some"))
-  model = build_model(tiny_config("one_head", attention="cudnn", impl="cpu"))
-  with pytest.raises(ValueError, match="impl 'cpu' runs msjax's own attention kernel"):
-    jax.eval_shape(model.apply, {"params": one_head_params}, jnp.zeros((1, 28, 28, 3)))
+  # The CPU form runs msjax's attention whatever an accelerator config chose.
+  x = jnp.zeros((1, 28, 28, 3)) + jnp.arange(3.0)
+  want = build_model(tiny_config("one_head", impl="cpu")).apply({"params": one_head_params}, x)
+  got = build_model(tiny_config("one_head", attention="cudnn", impl="cpu")).apply({"params": one_head_params}, x)
+  np.testing.assert_array_equal(np.asarray(got["depth"]), np.asarray(want["depth"]))
 
 
 @pytest.mark.parametrize("impl", ["reference", "cpu"])

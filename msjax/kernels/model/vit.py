@@ -106,15 +106,15 @@ class Block(nn.Module):
   mlp_ratio: float
   ffn: str = "mlp"
   dtype: Any = jnp.float32
+  # An accelerator's choice (msjax/models/vit.py); the same function here, which
+  # msjax's attention computes on a CPU whatever the config says (a checkpoint
+  # of a pod config predicts on a CPU as it is).
   attention: str = "xla"
   matmul_dtype: Any = None
   options: KernelOptions = KernelOptions()
 
   @nn.compact
   def __call__(self, x):  # [B, N, D]
-    if self.attention != "xla":
-      raise ValueError(f"model config attention {self.attention!r}: impl 'cpu' runs msjax's own "
-                       f"attention kernel; use attention='xla' (the default) or impl='reference'")
     d = x.shape[-1]
     # The norms are applied inside the Dense layers after them (NormDense).
     norm = lambda name: LayerNormWeights(name=name)(d)
