@@ -14,7 +14,8 @@ fsdp rule, examples over every chip):
                 the jit a Predictor(mesh=...) calls), one anchor
   predict_auto  the same for anchor='auto' (MetricSolver.auto_heads: every anchor's heads)
   predict_multi MetricSolver.multi_anchor (every anchor's near, mask and far maps), jitted here
-                with the same shardings (the Predictor does not call it)
+                with the same shardings and, as the Predictor's network, run per device
+                under a shard_map over the batch axes (the Predictor does not call it)
 
 The compile runs in a child process with `--xla_dump_to`. XLA's optimized,
 partitioned HLO and its buffer assignment (one chip's program) appear in the
@@ -271,7 +272,13 @@ def build_program(args, config):
   if args.program == "predict_multi":
     def network(params, x):
       return model.apply({"params": params}, normalize_images(x * 255.0), method="multi_anchor")
-    fn = jax.jit(network, in_shardings=(param_shardings, batch_sharding), out_shardings=batch_sharding)
+
+    # Per device, as the Predictor runs its network: a plain jit of multi_anchor over
+    # batch-split images does not keep the split through the heads (docs/SCALING.md).
+    by_image = jax.sharding.PartitionSpec(parallel.BATCH_AXES)
+    local = jax.shard_map(network, mesh=mesh, in_specs=(jax.sharding.PartitionSpec(), by_image),
+                          out_specs=by_image, check_vma=False)
+    fn = jax.jit(local, in_shardings=(param_shardings, batch_sharding), out_shardings=batch_sharding)
     flops = _model_forward_flops(network, params, images)
     return fn, (params, x), flops
   # The Predictor's own jitted network: its inputs' shardings are the ones a
@@ -279,9 +286,10 @@ def build_program(args, config):
   programs = inference.depth_function(model, model_config, mesh)
   mode = "auto" if args.program == "predict_auto" else "fixed"
   idx = sds((batch,), jnp.int32)
-  # Counted on the function it jits (a jit with compiler options cannot be traced inside another).
-  flops = _model_forward_flops(functools.partial(programs._network, mode=mode, flip=False),
-                               params, images, anchor_idx)
+  # Counted on the model's apply at the global batch (the jitted program runs it per
+  # device under a shard_map, whose jaxpr holds one device's share).
+  normalized = jax.ShapeDtypeStruct(images.shape, images.dtype)
+  flops = _model_forward_flops(functools.partial(programs._apply, mode=mode), params, normalized, anchor_idx)
   return Lowerable(programs.network, dict(mode=mode, flip=False)), (params, x, idx), flops
 
 

@@ -54,6 +54,7 @@ images and gets every depth back.
 
 from __future__ import annotations
 
+import functools
 import json
 from typing import Any
 
@@ -61,6 +62,7 @@ import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import PartitionSpec as P
 
 from msjax import checkpoint
 from msjax import models
@@ -169,7 +171,7 @@ class _DepthFunction:
 
   def __init__(self, model, kind: str, anchors: tuple[float, ...], k: float, eps: float,
                truncated: bool, hard_fusion: bool, mesh):
-    self.model, self.kind, self.anchors = model, kind, anchors
+    self.model, self.kind, self.anchors, self.mesh = model, kind, anchors, mesh
     self.k, self.eps, self.truncated, self.hard_fusion = k, eps, truncated, hard_fusion
     # Two stages: the network compiles once per network input size (few: multiples
     # of 14), the cheap resize and fusion once per image size. Inputs arrive placed
@@ -193,10 +195,23 @@ class _DepthFunction:
                       band_rows=min(band_rows, out_size[0]))
 
   def _network(self, params, x, anchor_idx, *, mode: str, flip: bool):
-    """The model's outputs at the network's resolution, the mirrored images after the others."""
+    """The model's outputs at the network's resolution, the mirrored images after the others.
+
+    Each device runs the network on its own images (a shard_map over the mesh's
+    batch axes), so no activation of an image leaves its device, the
+    multi-anchor heads' neither; parameters stored split over 'fsdp' are
+    gathered whole once per call.
+    """
     x = (x - jnp.asarray(layers.IMAGENET_MEAN)) / jnp.asarray(layers.IMAGENET_STD)
     if flip:
       x = jnp.concatenate([x, x[:, :, ::-1]], axis=0)
+    by_image = P(parallel.BATCH_AXES)
+    local = jax.shard_map(functools.partial(self._apply, mode=mode), mesh=self.mesh,
+                          in_specs=(P(), by_image, by_image), out_specs=by_image, check_vma=False)
+    return local(params, x, anchor_idx)
+
+  def _apply(self, params, x, anchor_idx, *, mode: str):
+    """The model on normalized images x `[B, h, w, 3]`: its outputs for `mode`."""
     variables = {"params": params}
     if mode == "one_head":
       return self.model.apply(variables, x)
