@@ -304,6 +304,8 @@ def child_main(args) -> None:
   from msjax import models
   info = dict(module=module_name, model_flops=model_flops, lower_s=round(time.time() - started, 1),
               dtype=str(config.model.get("dtype", "float32")),
+              attention=str(config.model.get("attention") or "xla"),
+              remat_policy=str(config.model.get("remat_policy") or "none"),
               impl=models.resolve_impl(config.model, devices=_devices(args.topology)))
   _write_json(os.path.join(args.out, "lowered.json"), info)
   compiled = lowered.compile()
@@ -429,7 +431,7 @@ def summarize(args, kind, chips, mesh, lowered, compiled, files, wall_s) -> dict
   result = dict(
       topology=args.topology, mesh=mesh, chips=chips, program=args.program, config=args.config,
       overrides=list(args.set), batch=args.batch, images_per_chip=args.batch // chips, dtype=lowered["dtype"],
-      impl=lowered.get("impl"),
+      impl=lowered.get("impl"), attention=lowered.get("attention"), remat_policy=lowered.get("remat_policy"),
       compile_finished=compiled is not None, lower_s=lowered["lower_s"], wall_s=round(wall_s, 1),
       per_chip_bytes=per_chip, hbm_bytes=chip and chip["hbm_bytes"],
       fits=None if chip is None else per_chip["peak"] <= chip["hbm_bytes"],
