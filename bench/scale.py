@@ -83,6 +83,7 @@ SUITE = [
     ("v5e:16x16", "data=64,fsdp=4", VITL, 1024, "train", BF16 + ("model.remat_policy=full",)),
     ("v5e:16x16", "data=64,fsdp=4", VITL, 1024, "train", BF16 + ("model.remat_policy=dots_with_no_batch_dims_saveable",)),
     ("v5e:16x16", "data=16,fsdp=16", VITL, 1024, "train", BF16),
+    ("v5p:4x4x4", "data=16,fsdp=4", VITL, 512, "train", F32),
     ("v5p:4x4x4", "data=16,fsdp=4", VITL, 512, "train", BF16_XLA),
     ("v5p:4x4x4", "data=16,fsdp=4", VITL, 512, "train", BF16),
     ("v5p:4x4x4", "data=1,fsdp=64", VITG, 512, "train", BF16),
