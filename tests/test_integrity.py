@@ -175,8 +175,6 @@ def test_train_checkpoints_refuse_a_corrupt_step_and_set_it_aside(tmp_path):
 def test_eval_refuses_a_corrupt_checkpoint_in_one_line(corrupt, tmp_path):
   root, pattern = corrupt
   config = os.path.join(REPO, "configs", "eval.py")
-  if not os.path.exists(config):
-    pytest.skip("configs/eval.py not present")
   result = subprocess.run([sys.executable, os.path.join(REPO, "eval.py"), f"--config={config}:benchmark=synthetic",
                            f"--checkpoint={root}", f"--workdir={tmp_path / 'eval'}"],
                           capture_output=True, text=True, cwd=REPO, timeout=600,
