@@ -46,7 +46,9 @@ CORRUPTIONS = {
     # the array decodes to other values or does not decode at all.
     "flipped": (lambda step: _flip(_largest_array_file(step)),
                 r"params: array \S+ (does not match the checksum|unreadable)"),
-    "truncated": (lambda step: _truncate(_largest_array_file(step)), r"params: array .* unreadable"),
+    # The same for a cut: orbax names the array it failed on when its error does.
+    "truncated": (lambda step: _truncate(_largest_array_file(step)),
+                  r"params: (array \S+ )?(does not match the checksum|unreadable)"),
     "metadata": (lambda step: _truncate(os.path.join(step, "model_config", "metadata")),
                  r"model_config: unreadable"),
 }
