@@ -182,5 +182,6 @@ def test_eval_refuses_a_corrupt_checkpoint_in_one_line(corrupt, tmp_path):
                           capture_output=True, text=True, cwd=REPO, timeout=600,
                           env=dict(os.environ, JAX_PLATFORMS="cpu", HF_HUB_OFFLINE="1"))
   assert result.returncode == 1, result.stderr[-2000:]
-  assert "Traceback" not in result.stderr
+  # No traceback through msjax (asyncio may print one of its own as the interpreter exits).
+  assert not re.search(r'File "[^"]*(msjax|eval\.py)', result.stderr), result.stderr[-2000:]
   assert re.search(_expected_line(root, pattern), result.stderr), result.stderr[-2000:]
