@@ -222,6 +222,11 @@ def load_config(spec: str):
   path, _, arg = spec.partition(":")
   if not os.path.isfile(path):
     raise FileNotFoundError(f"config file {path!r} does not exist")
+  # A config may import its siblings (`from configs import common`), as it can
+  # under train.py, which sits beside the configs/ folder.
+  root = os.path.dirname(os.path.dirname(os.path.abspath(path)))
+  if root not in sys.path:
+    sys.path.append(root)
   module_spec = importlib.util.spec_from_file_location("msjax_demo_config", path)
   module = importlib.util.module_from_spec(module_spec)
   module_spec.loader.exec_module(module)

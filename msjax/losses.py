@@ -1,4 +1,5 @@
-"""Losses: Metric-Solver's masked L2 + BCE, and the one-head baseline's SiLog.
+"""Losses: Metric-Solver's masked L2 + BCE, and the one-head baseline's SiLog
+(or, for a loss-controlled ablation, the L2 that Metric-Solver's near head uses).
 
 Each term is a sum over pixels divided by that term's pixel count over the
 whole batch (clamped to >= 1). Inside a `jax.jit` over a sharded global batch
@@ -85,4 +86,26 @@ def one_head_loss(depth_pred, depth, valid, *, min_depth: float = 1e-3, max_dept
   variance = masked_mean(g ** 2, mask) - variance_focus * masked_mean(g, mask) ** 2
   # The clamp keeps the gradient finite where the variance is 0 (sqrt'(0) = inf).
   loss = jnp.sqrt(jnp.maximum(variance, 1e-12))
+  return loss, dict(loss=loss)
+
+
+def one_head_l2_loss(depth_pred, depth, valid, *, min_depth: float = 1e-3, max_depth: float):
+  """The one-head baseline under Metric-Solver's loss: L2 on depth / max_depth.
+
+  mean((pred - gt)^2) / max_depth^2 on valid pixels with min_depth <= gt <= max_depth,
+  as the near head's L2 on d / a with a = max_depth (docs/METHOD.md, "Loss"). It
+  weights an error of e metres by 1 / max_depth^2 at every depth, where SiLog
+  weights it by about 1 / gt^2: the loss-controlled twin of the ablation.
+
+  Args:
+    depth_pred: [B, H, W] metres.
+    depth, valid: [B, H, W] ground truth and its mask.
+
+  Returns:
+    (loss, dict(loss=loss)).
+  """
+  depth = jnp.asarray(depth, jnp.float32)
+  mask = jnp.asarray(valid, bool) & (depth >= min_depth) & (depth <= max_depth)
+  error = (depth_pred.astype(jnp.float32) - jnp.where(mask, depth, 0.0)) / max_depth
+  loss = masked_mean(error ** 2, mask)
   return loss, dict(loss=loss)

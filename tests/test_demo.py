@@ -101,7 +101,8 @@ def test_error_picture_marks_unevaluated_pixels_grey():
 
 
 ABLATED = {"fixed_anchor": {"model.anchors"}, "no_mask": {"model.truncated", "loss.weights", "loss.truncated"},
-           "one_head": {"model", "loss"}}
+           "one_head": {"model", "loss"}, "one_head_l2": {"model", "loss"},
+           "full_film": {"model.anchor_conditioning"}}
 
 
 def _flatten(tree, prefix=""):
@@ -122,11 +123,25 @@ def test_ablations_differ_from_the_full_model_only_where_ablated(variant):
   covered = {k for k in differ if any(k == a or k.startswith(a + ".") for a in ABLATED[variant])}
   assert differ == covered, f"{variant} also changes {sorted(differ - covered)}"
   assert differ, f"{variant} changes nothing"
-  if variant == "one_head":
+  if variant.startswith("one_head"):
     assert ablation["model"]["name"] == "one_head" and ablation["model"]["max_depth"] == 80.0
+    assert ablation["loss"] == {"kind": "l2" if variant == "one_head_l2" else "silog"}
     assert ablation["model"]["encoder"] == full["model"]["encoder"]
     assert ablation["model"]["input_size"] == full["model"]["input_size"]
   models.build_model(ablation["model"])
+
+
+@pytest.mark.parametrize("variant", ["full", "full_film", "fixed_anchor", "no_mask", "one_head", "one_head_l2"])
+def test_finetune_from_a_pretrained_one_head_changes_only_init_steps_seed_and_optimizer(variant):
+  scratch = demo.load_config(f"{CONFIG}:{variant}").to_dict()
+  tuned = demo.load_config(f"{CONFIG}:variant={variant},init=runs/pretrained,seed=2,steps=300").to_dict()
+  assert tuned["init_from"] == "runs/pretrained" and tuned["seed"] == 2 and tuned["total_steps"] == 300
+  # The paper's protocol: Metric-Solver takes the pretrained encoder with fresh heads; a one head all of it.
+  assert tuned["init_params"] == (None if variant.startswith("one_head") else ("pretrained",))
+  assert tuned["checkpoint_every"] == tuned["eval_every"] == 300
+  for key in ("model", "loss", "data", "eval", "batch_size"):
+    assert tuned[key] == scratch[key], key
+  assert tuned["optimizer"]["lr"] < scratch["optimizer"]["lr"]
 
 
 def test_unknown_variant_is_refused():

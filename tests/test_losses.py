@@ -122,6 +122,39 @@ def test_one_head_silog_matches_numpy():
   assert np.all(np.isfinite(np.asarray(grad)))
 
 
+def test_one_head_l2_matches_numpy_and_ignores_sky_and_far_pixels():
+  rng = np.random.default_rng(6)
+  depth = rng.uniform(0.5, 100, (2, 4, 5)).astype(np.float32)
+  depth[0, 0, 0] = np.inf
+  depth[1, 0, 0] = np.nan
+  valid = rng.uniform(size=depth.shape) > 0.1
+  pred = rng.uniform(0.5, 80, depth.shape).astype(np.float32)
+  loss, terms = losses.one_head_l2_loss(pred, depth, valid, max_depth=80.0)
+  m = valid & (depth >= 1e-3) & (depth <= 80.0)
+  np.testing.assert_allclose(float(loss), np.mean(((pred[m] - depth[m]) / 80.0) ** 2), rtol=1e-5)
+  assert float(terms["loss"]) == float(loss)
+  grad = jax.grad(lambda p: losses.one_head_l2_loss(p, depth, valid, max_depth=80.0)[0])(pred)
+  assert np.all(np.isfinite(np.asarray(grad))) and np.all(np.asarray(grad)[~m] == 0)
+
+
+def test_one_head_loss_kind_is_chosen_by_the_config():
+  from msjax import models
+  from msjax.train import step
+  config = models.tiny_config("one_head", relative=False, max_depth=80.0)
+  model = models.build_model(config)
+  params = models.init_params(config, jax.random.key(0), (28, 28))
+  rng = np.random.default_rng(7)
+  batch = dict(image=rng.uniform(size=(1, 28, 28, 3)).astype(np.float32),
+               depth=rng.uniform(1, 60, (1, 28, 28)).astype(np.float32), valid=np.ones((1, 28, 28), bool))
+  depth = model.apply({"params": params}, models.normalize_images(batch["image"]))["depth"]
+  for kind, reference in (("silog", losses.one_head_loss), ("l2", losses.one_head_l2_loss)):
+    loss, _ = step.make_loss_fn(model, config, dict(kind=kind))(params, batch, None, 0)
+    expected, _ = reference(depth, batch["depth"], batch["valid"], max_depth=80.0)
+    np.testing.assert_allclose(float(loss), float(expected), rtol=1e-5)
+  with pytest.raises(ValueError, match="loss.kind='l1'"):
+    step.make_loss_fn(model, config, dict(kind="l1"))
+
+
 def test_loss_is_independent_of_batch_split():
   """Per-term normalisation over the whole batch: a global mean, not a mean of means."""
   outputs, depth, valid, anchors = make_batch(6)

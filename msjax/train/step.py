@@ -73,11 +73,16 @@ def make_loss_fn(model, model_config, loss_config) -> Callable:
     if model_config.get("relative", True):
       raise ValueError("training a one_head needs the metric variant: relative=False and max_depth")
     max_depth = float(model_config["max_depth"])
+    kinds = {"silog": losses.one_head_loss, "l2": losses.one_head_l2_loss}
+    kind = loss_config.get("kind", "silog")
+    if kind not in kinds:
+      raise ValueError(f"loss.kind={kind!r} for a one_head model: expected one of {sorted(kinds)}")
+    one_head_loss = kinds[kind]
 
     def loss_fn(params, batch, rng, step):
       del rng, step  # one_head draws nothing
       depth = model.apply({"params": params}, normalize_images(batch["image"]))["depth"]
-      return losses.one_head_loss(depth, batch["depth"], batch["valid"], max_depth=max_depth)
+      return one_head_loss(depth, batch["depth"], batch["valid"], max_depth=max_depth)
     return loss_fn
   raise ValueError(f"model config name {name!r}: expected 'metric_solver' or 'one_head'")
 
