@@ -3,6 +3,7 @@ docs/RESULTS.md and docs/pictures/ (regenerated, never edited by hand).
 
   .venv/bin/python bench/ablations.py [--workdir runs/ablations] [--scenes 32] [--seeds 0,1,2]
                                       [--steps 500] [--out docs/RESULTS.md] [--pictures docs/pictures]
+                                      [--from_results]
 
 Two stages, as the paper starts every Table 4 model from Depth Anything V2:
   1. `pretrained`: a one_head model (`configs/demo.py:one_head`) trained once on the
@@ -515,6 +516,11 @@ def results_markdown(report: dict, names, out: str) -> str:
       "± the standard deviation over seeds. The one-head baseline runs under two losses, Depth Anything V2's SiLog "
       "and Metric-Solver's L2 (on depth / 80 m), so that the comparison with the full model is loss-controlled.",
       "",
+      "Read the one-head rows with their start in mind: their head was trained in stage 1 and goes on, while the "
+      "Metric-Solver heads start at random, as the paper's do. A fine-tune this short favours the baselines; "
+      "`fixed_anchor` and `no_mask` start as the full model does, so they are the design comparison that is fair "
+      "at any length, and the pretrained one head's own row below shows how far the fresh heads still have to go.",
+      "",
       f"Test set: the synthetic source's `test` split (never trained on), seed {report['test']['seed']}, "
       f"{report['test']['scenes']} indoor and {report['test']['scenes']} outdoor scenes of "
       f"{report['test']['size'][0]}x{report['test']['size'][1]} pixels. Metrics per image, then averaged; indoor "
@@ -618,7 +624,15 @@ def main(argv=None) -> int:
   parser.add_argument("--out", default=os.path.join(REPO, "docs", "RESULTS.md"))
   parser.add_argument("--pictures", default=os.path.join(REPO, "docs", "pictures"))
   parser.add_argument("--models", default=",".join(MODELS), help="comma-separated subset of " + ",".join(MODELS))
+  parser.add_argument("--from_results", action="store_true",
+                      help="rewrite --out from WORKDIR/results.json only: no training, evaluation or pictures")
   args = parser.parse_args(argv)
+  if args.from_results:
+    with open(os.path.join(args.workdir, "results.json")) as f:
+      report = json.load(f)
+    with open(args.out, "w") as f:
+      f.write(results_markdown(report, [n for n in MODELS if n in report["models"]], os.path.abspath(args.out)))
+    return 0
   names = [n for n in MODELS if n in args.models.split(",")]
   if "full" not in names:
     raise SystemExit("bench/ablations.py: --models must include 'full'")
