@@ -53,8 +53,11 @@ def test_bad_overrides_fail_in_one_line(item, message):
   assert "\n" not in str(error.value)
 
 
-@pytest.mark.skipif(importlib.util.find_spec("libtpu") is not None, reason="libtpu is installed here")
-def test_missing_libtpu_is_one_clear_line(capsys):
+def test_missing_libtpu_is_one_clear_line(capsys, monkeypatch):
+  # Runs whether or not this Python has libtpu: the check sees it missing.
+  find_spec = importlib.util.find_spec
+  monkeypatch.setattr(scale.importlib.util, "find_spec",
+                      lambda name, *args: None if name == "libtpu" else find_spec(name, *args))
   status = scale.main(["--topology", "v5e:2x2", "--mesh", "data=4", "--batch", "8",
                        "--config", os.path.join(ROOT, "configs/demo.py")])
   err = capsys.readouterr().err.strip()
