@@ -222,10 +222,6 @@ def anchor_table(per_seed: dict, scene: str, key) -> dict:
           for a in first}
 
 
-def mean_of(per_seed: dict, pick) -> float:
-  return float(np.mean([pick(s) for s in per_seed.values()]))
-
-
 def clearly_better(a: dict, b: dict, metric: str) -> bool:
   """a's mean better than b's by more than the two spreads together."""
   gap = a["mean"] - b["mean"] if metric in HIGHER_IS_BETTER else b["mean"] - a["mean"]
@@ -355,8 +351,10 @@ def verdict_of(matches: int, total: int) -> str:
   return "**agrees**" if matches == total else "**agrees in part**" if matches else "**does not agree**"
 
 
-def sky_fraction(per_seed: dict, anchor: str, threshold: str) -> dict:
-  return seed_stats([s["synthetic"]["outdoor"]["anchors"][anchor]["sky"]["beyond"][threshold]
+def sky_fraction(per_seed: dict, anchor: str, threshold: str, percent: bool = False) -> dict:
+  """seed_stats of the fraction (or percentage) of outdoor sky pixels predicted beyond `threshold`."""
+  scale = 100.0 if percent else 1.0
+  return seed_stats([scale * s["synthetic"]["outdoor"]["anchors"][anchor]["sky"]["beyond"][threshold]
                      / max(s["synthetic"]["outdoor"]["anchors"][anchor]["sky"]["pixels"], 1)
                      for s in per_seed.values()])
 
@@ -463,8 +461,7 @@ def results_markdown(report: dict, names, out: str) -> str:
   for name, anchor in (("full", "80"), ("full", AUTO), ("full_film", "80"), ("one_head", "none"),
                        ("one_head_l2", "none")):
     if name in names:
-      cells = [_pm({k: (100 * v if isinstance(v, float) else v) for k, v in sky_fraction(models[name], anchor, t).items()}, 1)
-               + "%" for t in thresholds]
+      cells = [_pm(sky_fraction(models[name], anchor, t, percent=True), 1) + "%" for t in thresholds]
       sky_rows.append(f"| {TITLES[name]} | {anchor} | " + " | ".join(cells) + " |")
   masks = ["| anchor | " + " | ".join(f"{s} predicted near | {s} truly near | {s} mask accuracy"
                                      for s in demo.SCENE_TYPES) + " |", "|---|" + "---|" * 6]
@@ -628,7 +625,11 @@ def main(argv=None) -> int:
                       help="rewrite --out from WORKDIR/results.json only: no training, evaluation or pictures")
   args = parser.parse_args(argv)
   if args.from_results:
-    with open(os.path.join(args.workdir, "results.json")) as f:
+    path = os.path.join(args.workdir, "results.json")
+    if not os.path.isfile(path):
+      raise SystemExit(f"bench/ablations.py --from_results: {path} does not exist (a copy of the published run: "
+                       "bench/results/ablations_2026-12-20/, as --workdir)")
+    with open(path) as f:
       report = json.load(f)
     with open(args.out, "w") as f:
       f.write(results_markdown(report, [n for n in MODELS if n in report["models"]], os.path.abspath(args.out)))
