@@ -404,6 +404,8 @@ def analyse_module(text: str, loop_weighted: bool = True, top: int = 5) -> dict:
   dot_dtypes {'bf16xbf16->f32': count}, sequential_loops [{name, trip_count, runs, op_name}],
   most_bytes_accessed: the `top` ops that read and write the most, loops weighted,
   all_gathers_by_layer {'forward' | 'backward': {layer: count}}: see `gather_layer`).
+  Collectives are counted once per channel_id (every piece of a split collective
+  shares it); one without a channel id counts on its own.
   """
   module = parse_module(text)
   times = multiplicities(module, loop_weighted)
@@ -414,6 +416,10 @@ def analyse_module(text: str, loop_weighted: bool = True, top: int = 5) -> dict:
   dot_dtypes: Counter = Counter()
   loops = []
   gathers: dict[str, Counter] = {"forward": Counter(), "backward": Counter()}
+  # One collective per channel: XLA:TPU's async collective fusion splits a
+  # collective into a start, continuations fused into compute, and a done, each
+  # holding a copy of the op under the collective's one channel_id.
+  pieces: dict[tuple, tuple] = {}
   for name, count in times.items():
     top_level = name not in inner
     for instruction in module.computations[name]:
@@ -426,19 +432,23 @@ def analyse_module(text: str, loop_weighted: bool = True, top: int = 5) -> dict:
         heaviest.append((moved, instruction))
       kind = collective_kind(instruction.opcode)
       if kind is not None:
-        entry = collectives.setdefault(kind, dict(count=0, bytes=0))
-        entry["count"] += int(count)
-        entry["bytes"] += int(collective_bytes(module, instruction) * count)
-        if kind == "all-gather":
-          layer = gather_layer(_op_name(instruction))
-          if layer is not None:
-            gathers[layer[0]][layer[1]] += int(count)
+        key = (kind, _channel_id(instruction) or instruction.name)
+        moved = collective_bytes(module, instruction)
+        runs, size, op_name = pieces.get(key, (0, 0, _op_name(instruction)))
+        pieces[key] = (max(runs, count), max(size, moved), op_name)
       if instruction.opcode in ("dot", "convolution"):
         lhs, rhs = (arrays(module.shapes.get(o, ""))[0][0] for o in instruction.operands[:2])
         dot_dtypes[f"{lhs}x{rhs}->{arrays(instruction.shape)[0][0]}"] += int(count)
       if instruction.opcode == "while":
         loops.append(dict(name=instruction.name, trip_count=trip_count(instruction), runs=int(count),
                           op_name=_op_name(instruction)))
+  for (kind, _), (runs, size, op_name) in pieces.items():
+    entry = collectives.setdefault(kind, dict(count=0, bytes=0))
+    entry["count"] += int(runs)
+    entry["bytes"] += int(size * runs)
+    layer = gather_layer(op_name) if kind == "all-gather" else None
+    if layer is not None:
+      gathers[layer[0]][layer[1]] += int(runs)
   heaviest.sort(key=lambda item: -item[0])
   by_bytes = [dict(name=i.name, opcode=i.opcode, bytes=int(moved), shape=i.shape.split("{")[0],
                    op_name=_op_name(i)) for moved, i in heaviest[:top]]
@@ -464,6 +474,11 @@ def gather_layer(op_name: str | None) -> tuple[str, str] | None:
     path = _WRAPPER.sub(r"\1", path)
   parts = [p for p in path.split("/") if p][:-1]  # the last part is the primitive
   return ("backward" if backward else "forward"), "/".join(parts)
+
+
+def _channel_id(instruction: Instruction) -> str | None:
+  match = re.search(r"\bchannel_id=(\d+)", instruction.attrs)
+  return match.group(1) if match else None
 
 
 def _op_name(instruction: Instruction) -> str | None:

@@ -68,6 +68,32 @@ def test_blocked_keeps_no_n_by_n_array_for_the_backward():
     assert has_square == keeps_square, (form, shapes)
 
 
+def _equations(jaxpr):
+  """Every equation of a jaxpr, those of its sub-jaxprs (jax.checkpoint's) included."""
+  for eqn in jaxpr.eqns:
+    yield eqn
+    for param in eqn.params.values():
+      inner = getattr(param, "jaxpr", param)
+      if isinstance(inner, jax.extend.core.Jaxpr):
+        yield from _equations(inner)
+
+
+@pytest.mark.parametrize("dtype", [jnp.bfloat16, jnp.float32])
+def test_blocked_logits_in_the_input_dtype_softmax_in_float32(dtype):
+  """The q k^T dot returns q's dtype (bfloat16 logits: half the HBM bytes on TPU);
+  the exponentials run in float32 whatever the dtype; the output is in v's dtype."""
+  b, n, heads, d, chunk = 1, 40, 2, 8, 16
+  q, k, v = (jnp.zeros((b, n, heads, d), dtype) for _ in range(3))
+  jaxpr = jax.make_jaxpr(lambda q, k, v: vit.blocked_attention(q, k, v, chunk))(q, k, v)
+  eqns = list(_equations(jaxpr.jaxpr))
+  logits = [e.outvars[0].aval for e in eqns if e.primitive.name == "dot_general"
+            and e.outvars[0].aval.shape[-1] == n]
+  assert [a.shape[2] for a in logits] == [16, 16, 8]  # one q k^T per chunk
+  assert {a.dtype for a in logits} == {jnp.dtype(dtype)}
+  assert {e.outvars[0].aval.dtype for e in eqns if e.primitive.name == "exp"} == {jnp.dtype(jnp.float32)}
+  assert jaxpr.out_avals[0].dtype == dtype
+
+
 def test_a_model_with_blocked_attention_equals_xla():
   config = models.tiny_config("one_head", relative=True)
   images = jax.random.uniform(jax.random.key(2), (1, 28, 42, 3))

@@ -211,6 +211,47 @@ def test_all_gathers_counted_per_layer_and_pass():
   assert hlo_analysis.gather_layer(None) is None
 
 
+# XLA:TPU's async collective fusion: one all-gather (channel 7) split into a start,
+# a continuation fused into a compute fusion and a done, each holding a copy of
+# the op; channel 8 is a second, separate gather of the same weight.
+SPLIT_GATHER_HLO = textwrap.dedent("""
+  HloModule split
+
+  %start_body (p: f32[4,8]) -> f32[16,8] {
+    %p = f32[4,8]{1,0} parameter(0)
+    ROOT %ag.1 = f32[16,8]{1,0} all-gather(%p), channel_id=7, dimensions={0}, metadata={op_name="jit(step)/jvp(Model)/encoder/blocks_0/mlp/fc1/dot_general"}
+  }
+
+  %continuation (p: f32[4,8], x: f32[16,8]) -> f32[16,8] {
+    %p = f32[4,8]{1,0} parameter(0)
+    %x = f32[16,8]{1,0} parameter(1)
+    %ag.2 = f32[16,8]{1,0} all-gather(%p), channel_id=7, dimensions={0}, metadata={op_name="jit(step)/jvp(Model)/encoder/blocks_0/mlp/fc1/dot_general"}
+    ROOT %sum = f32[16,8]{1,0} add(%x, %x)
+  }
+
+  %done_body (p: f32[4,8]) -> f32[16,8] {
+    %p = f32[4,8]{1,0} parameter(0)
+    ROOT %ag.3 = f32[16,8]{1,0} all-gather(%p), channel_id=7, dimensions={0}, metadata={op_name="jit(step)/jvp(Model)/encoder/blocks_0/mlp/fc1/dot_general"}
+  }
+
+  ENTRY %main (w: f32[4,8], x: f32[16,8]) -> (f32[16,8], f32[16,8], f32[16,8], f32[16,8]) {
+    %w = f32[4,8]{1,0} parameter(0)
+    %x = f32[16,8]{1,0} parameter(1)
+    %s = f32[16,8]{1,0} fusion(%w), kind=kCustom, calls=%start_body
+    %c = f32[16,8]{1,0} fusion(%w, %x), kind=kLoop, calls=%continuation
+    %d = f32[16,8]{1,0} fusion(%w), kind=kCustom, calls=%done_body
+    %again = f32[16,8]{1,0} all-gather(%w), channel_id=8, dimensions={0}, metadata={op_name="jit(step)/jvp(Model)/encoder/blocks_0/mlp/fc1/dot_general"}
+    ROOT %out = (f32[16,8]{1,0}, f32[16,8]{1,0}, f32[16,8]{1,0}, f32[16,8]{1,0}) tuple(%s, %c, %d, %again)
+  }
+  """)
+
+
+def test_split_collective_counted_once_per_channel():
+  result = hlo_analysis.analyse_module(SPLIT_GATHER_HLO)
+  assert result["collectives"] == {"all-gather": dict(count=2, bytes=2 * 16 * 8 * 4)}
+  assert result["all_gathers_by_layer"] == {"forward": {"Model/encoder/blocks_0/mlp/fc1": 2}, "backward": {}}
+
+
 MEMORY_SPACES_HLO = textwrap.dedent("""
   HloModule spaces
 

@@ -66,13 +66,19 @@ def blocked_attention(q, k, v, chunk: int = ATTENTION_QUERY_CHUNK):
   the backward pass recomputes them from q, k, v instead of storing them: no
   N x N array outlives its chunk. Chunks are static slices (the last may be
   shorter), unrolled, so nothing is padded and XLA sees no loop.
+
+  The logits leave the dot in q's dtype (accumulated in float32 by the
+  hardware), as under torch's autocast, and are soft-maxed in float32. In
+  bfloat16 that halves the bytes of the chunks' logits, the largest HBM
+  traffic of a ViT-L train step on TPU (docs/SCALING.md). In float32 the
+  arithmetic is the "xla" form's.
   """
-  scale = q.shape[-1] ** -0.5
+  scale = q.shape[-1] ** -0.5  # 1/8 for 64-wide heads: exact in bfloat16
 
   @jax.checkpoint
   def rows(q_chunk, k, v):
-    logits = jnp.einsum("bqhd,bkhd->bhqk", q_chunk, k, preferred_element_type=jnp.float32) * scale
-    probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+    logits = jnp.einsum("bqhd,bkhd->bhqk", q_chunk, k) * scale
+    probs = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
     return jnp.einsum("bhqk,bkhd->bqhd", probs, v)
 
   n = q.shape[1]
