@@ -15,14 +15,20 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e ".[torch,test]"
 	touch $(STAMP)
 
+# pytest-xdist workers, one test file each at a time (a file's fixtures are
+# built once). XLA compiles on one thread, so two workers use 2 cores where one
+# used ~1.3; `make test WORKERS=0` runs in this process only.
+WORKERS ?= 2
+XDIST := $(if $(filter 0,$(WORKERS)),,-n $(WORKERS) --dist loadfile)
+
 # Every test (CI's command). pytest exits non-zero, 5, when it collects
 # nothing, so a selection that matches no test fails the target too.
 test: $(STAMP)
-	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -q tests
+	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -q $(XDIST) tests
 
-# All but the `slow` tests (tests/conftest.py): a few minutes on 2 cores.
+# All but the `slow` tests (tests/conftest.py).
 test-fast: $(STAMP)
-	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -q -m "not slow" tests
+	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -q $(XDIST) -m "not slow" tests
 
 demo: $(STAMP)
 	@if [ -f demo.sh ]; then bash demo.sh; else echo "make demo: the demo is not built yet (see the demo issue)"; exit 1; fi

@@ -3,8 +3,9 @@
 `make test` runs every test (CI's command); `make test-fast` runs
 `-m "not slow"`. A test is slow when it starts processes (train.py, eval.py
 or CLI runs, multi-process training, SIGTERM and kill), compares whole models
-with PyTorch or transformers, checks gradients through whole models, or
-compiles the CPU kernels' C++ (the longest calls of `pytest --durations`).
+with PyTorch or transformers, checks gradients through whole models, repeats a
+whole-model parity check at more grids or variants than the first, or compiles
+the CPU kernels' C++ (the longest calls of `pytest --durations`).
 A file may mark its own tests with `@pytest.mark.slow`;
 files that do not are marked here, by file and test name, in `SLOW`.
 """
@@ -29,6 +30,8 @@ SLOW = {
     "test_eval.py": ("eval_py", "protocol_rule"),
     "test_vit.py": ("remat",),
     "test_train_step.py": ("validation_fuses",),
+    # The fast tier keeps the tiny model's parity at one grid (42x56) and its gradients.
+    "test_impl_parity.py": ("outputs_agree[size0]", "outputs_agree[size2]", "film_agrees"),
 }
 
 

@@ -10,6 +10,8 @@ import pytest
 from msjax import models
 from msjax.models import vit
 
+from random_weights import random_params
+
 
 def _qkv(b, n, heads, d, seed=0):
   return jax.random.normal(jax.random.key(seed), (b, n, 3 * heads * d), jnp.float32)
@@ -97,7 +99,7 @@ def test_blocked_logits_in_the_input_dtype_softmax_in_float32(dtype):
 def test_a_model_with_blocked_attention_equals_xla():
   config = models.tiny_config("one_head", relative=True)
   images = jax.random.uniform(jax.random.key(2), (1, 28, 42, 3))
-  params = models.init_params(config, jax.random.key(0))
+  params = random_params(config)
   outputs = {}
   for form in ("xla", "blocked"):
     model = models.build_model(dict(config, attention=form), impl="reference")

@@ -7,6 +7,8 @@ import pytest
 
 from msjax import losses
 
+from random_weights import random_params
+
 K = 0.025
 
 
@@ -142,7 +144,7 @@ def test_one_head_loss_kind_is_chosen_by_the_config():
   from msjax.train import step
   config = models.tiny_config("one_head", relative=False, max_depth=80.0)
   model = models.build_model(config)
-  params = models.init_params(config, jax.random.key(0), (28, 28))
+  params = random_params(config)  # any weights: the loss is under test, not the initializer
   rng = np.random.default_rng(7)
   batch = dict(image=rng.uniform(size=(1, 28, 28, 3)).astype(np.float32),
                depth=rng.uniform(1, 60, (1, 28, 28)).astype(np.float32), valid=np.ones((1, 28, 28), bool))

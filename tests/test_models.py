@@ -191,14 +191,20 @@ def test_bad_configs_and_inputs(one_head_params):
   np.testing.assert_array_equal(np.asarray(got["depth"]), np.asarray(want["depth"]))
 
 
+@pytest.fixture(scope="module")
+def film_initial_params():
+  # Both implementations share one parameter tree, so one init serves both.
+  return init_params(tiny_config(anchor_conditioning="film"), jax.random.key(5, impl="rbg"))
+
+
 @pytest.mark.parametrize("impl", ["reference", "cpu"])
-def test_film_starts_as_add(solver, images, impl):
+def test_film_starts_as_add(solver, images, impl, film_initial_params):
   """FiLM conditioning with its initial scale (a zero kernel, a unit bias) is
   the additive conditioning, whatever the shifts: the same outputs from the
   same other parameters (the solver's anchor projections are non-zero)."""
   _, params, _ = solver
   film = tiny_config(anchor_conditioning="film", impl=impl)
-  fresh = init_params(film, jax.random.key(5, impl="rbg"))
+  fresh = film_initial_params
   film_params = flax.core.unfreeze(jax.tree.map(lambda x: x, params))
   for head in ("near_head", "far_head"):
     for i in range(4):
