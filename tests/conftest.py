@@ -3,9 +3,13 @@
 `make test` runs every test (CI's command); `make test-fast` runs
 `-m "not slow"`. A test is slow when it starts processes (train.py, eval.py
 or CLI runs, multi-process training, SIGTERM and kill), compares whole models
-with PyTorch or transformers, checks gradients through whole models, repeats a
-whole-model parity check at more grids or variants than the first, or compiles
-the CPU kernels' C++ (the longest calls of `pytest --durations`).
+with PyTorch or transformers, checks gradients through whole models, compiles
+the CPU kernels' C++, or repeats a whole-model check that the fast tier
+already makes once: at more grids, dtypes, remat policies or implementations,
+other corruptions of a checkpoint, other configs of a family (the longest
+calls of `pytest --durations`). So the fast tier still compiles the tiny
+model's init, forward (both implementations, float32 and bfloat16), predictor
+and export once each.
 A file may mark its own tests with `@pytest.mark.slow`;
 files that do not are marked here, by file and test name, in `SLOW`.
 """
@@ -23,15 +27,28 @@ SLOW = {
     "test_torch_model.py": ("matches_msjax", "auto_heads"),
     "test_convert_dav2.py": ("metric_solver_from_dav2",),
     "test_anchor_term.py": ("head_equals",),
-    "test_cpu_kernels.py": ("build", "built_once", "compiler", "another_cpu"),
-    "test_sharding.py": ("every_mesh", "device_count"),
+    "test_cpu_kernels.py": ("build", "built_once", "compiler", "another_cpu", "reach_every_kernel"),
+    "test_sharding.py": ("every_mesh", "device_count", "auto_axes"),
     "test_configs.py": ("runlocal",),
     "test_reference_without_kernels.py": ("",),
-    "test_eval.py": ("eval_py", "protocol_rule"),
+    "test_eval.py": ("eval_py", "protocol_rule", "sweep_scores"),
     "test_vit.py": ("remat",),
-    "test_train_step.py": ("validation_fuses",),
-    # The fast tier keeps the tiny model's parity at one grid (42x56) and its gradients.
-    "test_impl_parity.py": ("outputs_agree[size0]", "outputs_agree[size2]", "film_agrees"),
+    "test_train_step.py": ("validation_fuses", "[ablation:variant=", "[finetune:datasets="),
+    # The fast tier keeps the tiny model's parity at one grid (42x56), forward only.
+    "test_impl_parity.py": ("outputs_agree[size0]", "outputs_agree[size2]", "film_agrees", "gradients_agree"),
+    "test_models.py": ("film_starts_as_add", "[bfloat16_matmuls]", "[remat]", "[remat_dots_reference]",
+                       "[bfloat16_reference]", "[reference]", "[anchor_dim]"),
+    "test_inference.py": ("flip_tta", "batched_by_size", "round_the_encoder_matmuls"),
+    "test_losses.py": ("one_head_loss_kind",),
+    "test_integrity.py": ("[metadata]", "[truncated]"),
+    "test_output_layers.py": ("[shape1-", "[shape2-", "[shape3-", "[shape4-", "bfloat16_follows"),
+    "test_attention_reference.py": ("a_model_with_blocked",),
+    "test_layer_norm.py": ("rounded_matmuls",),
+    "test_large_inputs.py": ("row_bands_of_a_one_head", "[auto-False]"),
+    "test_predict_cli.py": ("matmul_dtype_flag", "intrinsics"),
+    "test_one_line_errors.py": ("anchor_auto_in_capitals",),
+    "test_conv.py": ("transpose[4]",),
+    "test_torch_export.py": ("[one_head-pth]",),
 }
 
 

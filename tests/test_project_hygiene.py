@@ -47,18 +47,27 @@ def test_no_tracked_file_outside_tests_speaks_of_sessions():
 
 
 def _make_command(target):
-  """The pytest command line `make TARGET` runs (make -n prints it, runs nothing)."""
-  printed = subprocess.run(["make", "-n", target], cwd=REPO, capture_output=True, text=True, check=True).stdout
+  """The pytest command line `make TARGET WORKERS=0` runs (make -n prints it, runs nothing)."""
+  printed = subprocess.run(["make", "-n", target, "WORKERS=0"], cwd=REPO, capture_output=True, text=True,
+                           check=True).stdout
   [line] = [line for line in printed.splitlines() if " pytest " in line]
   return line
+
+
+# Files with each kind of slow mark: a whole file, test-name parts, and a
+# file's own `@pytest.mark.slow`. Collecting only these keeps the check short.
+SELECTION_SAMPLE = ("test_multiprocess.py", "test_impl_parity.py", "test_cpu_kernels.py", "test_bfloat16.py")
 
 
 def test_make_test_fast_leaves_out_exactly_the_slow_tests():
   fast, full = _make_command("test-fast"), _make_command("test")
   fast_args, full_args = (shlex.split(command.split(" pytest ", 1)[1]) for command in (fast, full))
   assert "not slow" in fast_args and "-m" not in full_args and "-k" not in full_args
-  listed = subprocess.run(f"{fast} --collect-only", shell=True, cwd=REPO, capture_output=True, text=True,
-                          timeout=600)
+  assert fast_args[-1] == "tests", fast
+  assert not [name for name in conftest.SLOW if not (REPO / "tests" / name).is_file()]
+  sample = " ".join(f"tests/{name}" for name in SELECTION_SAMPLE)
+  listed = subprocess.run(f"{fast[:-len('tests')]}{sample} --collect-only", shell=True, cwd=REPO,
+                          capture_output=True, text=True, timeout=600)
   assert listed.returncode == 0, listed.stdout[-3000:] + listed.stderr[-3000:]
   ids = [line for line in listed.stdout.splitlines() if "::" in line]
   summary = re.search(r"(\d+)/(\d+) tests collected \((\d+) deselected\)", listed.stdout)
@@ -70,5 +79,5 @@ def test_make_test_fast_leaves_out_exactly_the_slow_tests():
   for node in ids:
     file_name, _, test_name = node.partition("::")
     assert not conftest.is_slow(Path(file_name).name, test_name), node
-  # The slow tier holds the whole-file entries at least: one test each.
-  assert deselected >= len(slow_files) and selected > deselected
+  # Each kind of mark left some test out, and the sample keeps fast tests too.
+  assert deselected >= 3 and selected > deselected
