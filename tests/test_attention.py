@@ -60,13 +60,14 @@ def test_attention_value_and_gradients_match_jax(shape, form):
   rng = np.random.default_rng(0)
   q, k, v, d_out = (jnp.asarray(rng.normal(size=shape) * 2, jnp.float32) for _ in range(4))
   heads = shape[1]
-  ours, ours_vjp = jax.vjp(lambda t: token_attention(t, heads, FORMS[form]), to_qkv(q, k, v))
+  # Jitted: op by op, the per-head loops' small programs compile one at a time.
+  ours, ours_vjp = jax.vjp(jax.jit(lambda t: token_attention(t, heads, FORMS[form])), to_qkv(q, k, v))
   (d_qkv,) = jax.jit(ours_vjp)(merge(d_out))
   exact, exact_grads = float64_reference(q, k, v, d_out)
   atol = 4e-5 if form == "default" else 1e-5
   np.testing.assert_allclose(ours, merge(exact), rtol=1e-5, atol=atol)
   np.testing.assert_allclose(d_qkv, to_qkv(*exact_grads), rtol=1e-4, atol=1e-4, err_msg="d_qkv against float64")
-  theirs, theirs_vjp = jax.vjp(lambda t: reference(t, heads), to_qkv(q, k, v))
+  theirs, theirs_vjp = jax.vjp(jax.jit(lambda t: reference(t, heads)), to_qkv(q, k, v))
   np.testing.assert_allclose(ours, theirs, rtol=1e-5, atol=3e-5)
   np.testing.assert_allclose(d_qkv, theirs_vjp(merge(d_out))[0], rtol=1e-4, atol=1e-4, err_msg="d_qkv")
 

@@ -181,12 +181,15 @@ def test_eval_table_names_known_protocols_and_readers():
 
 # --- runlocal: every pod config trains 2 steps and is evaluated ---------------
 
-@pytest.mark.parametrize("name, arg", [("pretrain_vitl", "runlocal"), ("finetune", "runlocal"),
-                                       ("ablation", "variant=no_mask,runlocal"),
-                                       ("ablation", "variant=one_head,runlocal")],
+@pytest.mark.parametrize("name, arg, eval_py", [("pretrain_vitl", "runlocal", True), ("finetune", "runlocal", False),
+                                                ("ablation", "variant=no_mask,runlocal", True),
+                                                ("ablation", "variant=one_head,runlocal", True)],
                          ids=["pretrain_vitl", "finetune", "ablation_no_mask", "ablation_one_head"])
-def test_runlocal_trains_two_steps_and_evaluates(tmp_path, cache_dir, name, arg):
-  """train.py and eval.py as a user runs them, on the config argument `runlocal`."""
+def test_runlocal_trains_two_steps_and_evaluates(tmp_path, cache_dir, name, arg, eval_py):
+  """train.py as a user runs it, on the config argument `runlocal`: 2 steps and
+  the in-training validation. eval.py then scores the checkpoint of each kind of
+  model (a Metric-Solver, a truncated no_mask one, a one_head); finetune's model
+  is pretrain_vitl's, so its eval.py run would repeat that one."""
   from msjax.train.metrics_log import read_metrics
 
   config = load(name, arg)
@@ -200,6 +203,8 @@ def test_runlocal_trains_two_steps_and_evaluates(tmp_path, cache_dir, name, arg)
   assert [r["step"] for r in records if "loss" in r] == [1, 2]
   [val] = [r for r in records if "val/abs_rel" in r]
   assert val["step"] == 2 and np.isfinite(val["val/abs_rel"]) and val["val/images"] == 2
+  if not eval_py:
+    return
 
   evaluate = [sys.executable, str(REPO / "eval.py"), f"--config={CONFIGS / 'eval.py'}:benchmark=synthetic",
               f"--checkpoint={workdir}", f"--workdir={tmp_path / 'eval'}", "--limit=1", "--input_size=28",

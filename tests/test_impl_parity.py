@@ -41,12 +41,17 @@ def images(size, batch, seed=0):
   return jnp.asarray(np.random.default_rng(seed).normal(size=(batch, *size, 3)), jnp.float32)
 
 
-def outputs(config, impl, params, x, method):
+def outputs(config, impl, params, x):
+  """{method: outputs} for every method in METHODS, from one jitted program:
+  one compile per implementation, the encoder traced once per method."""
   model = build_model(config, impl=impl)
-  if method == "__call__":
-    anchor_idx = jnp.arange(x.shape[0], dtype=jnp.int32) % len(config.anchors)
-    return jax.jit(model.apply)({"params": params}, x, anchor_idx)
-  return jax.jit(lambda p, x: model.apply({"params": p}, x, method=method))(params, x)
+  anchor_idx = jnp.arange(x.shape[0], dtype=jnp.int32) % len(config.anchors)
+
+  def every_method(p, x):
+    return {method: model.apply({"params": p}, x, *([anchor_idx] if method == "__call__" else []),
+                                method=method) for method in METHODS}
+
+  return jax.jit(every_method)(params, x)
 
 
 def gradients(config, impl, params, x):
@@ -67,9 +72,9 @@ def gradients(config, impl, params, x):
 
 
 def assert_outputs_agree(config, params, x):
+  every_want, every_got = outputs(config, "reference", params, x), outputs(config, "cpu", params, x)
   for method in METHODS:
-    want = outputs(config, "reference", params, x, method)
-    got = outputs(config, "cpu", params, x, method)
+    want, got = every_want[method], every_got[method]
     assert sorted(want) == sorted(got) == ["far", "mask_logit", "near"]
     for key in want:
       assert want[key].shape == got[key].shape, (method, key)

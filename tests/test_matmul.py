@@ -66,7 +66,7 @@ def test_only_a_dense_contraction_is_accepted():
 
 def bfloat16_dots(module, x):
   """The dot_generals of `module`'s forward with bfloat16 operands and a float32 result."""
-  params = module.init(jax.random.key(0), x)
+  params = jax.eval_shape(module.init, jax.random.key(0), x)  # lowering needs the shapes only
   text = jax.jit(module.apply).lower(params, x).as_text()
   return [line for line in text.splitlines() if "dot_general" in line
           and re.search(r"\(tensor<[^>]*xbf16>, tensor<[^>]*xbf16>\) -> tensor<[^>]*xf32>", line)]

@@ -12,7 +12,9 @@ import torch
 from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
 
 from msjax.cli import main as msjax_main
-from msjax.models import ANCHORS, build_model, count_params, init_params, model_config, tiny_config
+from msjax.models import ANCHORS, build_model, count_params, model_config, param_shapes, tiny_config
+
+from random_weights import random_params
 
 B, H, W = 2, 42, 56
 
@@ -24,13 +26,8 @@ def images():
 
 def leaves_like(config, params, seed=0):
   """A parameter tree for `config` taking every leaf of the same path and shape
-  from `params` and the others random: one Flax init per file is enough (the
-  compile of a jitted init is the slow part of these tests)."""
-  model = build_model(config)
-  args = (jnp.zeros((1, 14, 14, 3)),) + ((jnp.zeros((1,), jnp.int32),)
-                                         if config.name == "metric_solver" else ())
-  shapes = flax.traverse_util.flatten_dict(
-      jax.eval_shape(model.init, jax.random.key(0), *args)["params"])
+  from `params` and the others random."""
+  shapes = flax.traverse_util.flatten_dict(param_shapes(config))
   given = flax.traverse_util.flatten_dict(flax.core.unfreeze(params))
   rng = np.random.default_rng(seed)
   out = {}
@@ -40,26 +37,32 @@ def leaves_like(config, params, seed=0):
   return flax.traverse_util.unflatten_dict(out)
 
 
-def with_random_anchor_proj(params):
-  """Anchor projections start at zero; give them weights so anchors matter."""
+def initial_leaves(config, prefix, seed=0):
+  """{path: value} of the leaves of a real Flax `model.init` whose module name
+  starts with `prefix`. The jit returns only those, so XLA drops every other
+  initializer: compiling a whole init is what made these tests slow."""
+  model = build_model(config)
+  args = (jnp.zeros((1, 14, 14, 3)), jnp.zeros((1,), jnp.int32))
+
+  def init(rng):
+    flat = flax.traverse_util.flatten_dict(model.init(rng, *args)["params"])
+    return {path: v for path, v in flat.items() if any(name.startswith(prefix) for name in path)}
+
+  return jax.jit(init)(jax.random.key(seed, impl="rbg"))
+
+
+def with_leaves(params, leaves):
   flat = flax.traverse_util.flatten_dict(flax.core.unfreeze(params))
-  rng = np.random.default_rng(0)
-  for path, value in flat.items():
-    if any(p.startswith("anchor_proj_") for p in path):
-      flat[path] = jnp.asarray(rng.normal(scale=0.5, size=value.shape), value.dtype)
-  return flax.traverse_util.unflatten_dict(flat)
+  assert set(leaves) <= set(flat)
+  return flax.traverse_util.unflatten_dict({**flat, **leaves})
 
 
 @pytest.fixture(scope="module")
-def initial_params():
-  # An rbg key: fewer random kernels to compile than threefry's.
-  return init_params(tiny_config("metric_solver"), jax.random.key(0, impl="rbg"))
-
-
-@pytest.fixture(scope="module")
-def solver(initial_params):
-  model = build_model(tiny_config("metric_solver"))
-  return model, with_random_anchor_proj(initial_params), jax.jit(model.apply)
+def solver():
+  # Random weights, every leaf non-zero (the anchor projections too, so anchors matter).
+  config = tiny_config("metric_solver")
+  model = build_model(config)
+  return model, random_params(config), jax.jit(model.apply)
 
 
 @pytest.fixture(scope="module")
@@ -90,8 +93,8 @@ def test_metric_solver_shapes_and_ranges(solver, reference, images, overrides, a
       np.testing.assert_allclose(np.asarray(out[key]), np.asarray(reference[key]), atol=atol)
 
 
-def test_parameter_tree_names(initial_params):
-  params = initial_params
+def test_parameter_tree_names():
+  params = param_shapes(tiny_config("metric_solver"))  # the tree model.init returns, traced
   assert sorted(params) == ["anchor_embedding", "far_head", "near_head", "pretrained"]
   assert params["anchor_embedding"]["embedding"].shape == (len(ANCHORS), 32)
   assert "mask_conv" in params["near_head"] and "mask_conv" not in params["far_head"]
@@ -102,10 +105,15 @@ def test_parameter_tree_names(initial_params):
   assert {"patch_embed", "cls_token", "pos_embed", "blocks_0", "norm"} <= set(params["pretrained"])
 
 
-def test_anchor_projection_starts_at_zero(solver, initial_params, images):
-  apply = solver[2]
-  a = apply({"params": initial_params}, images, jnp.array([0, 0]))
-  b = apply({"params": initial_params}, images, jnp.array([5, 7]))
+def test_anchor_projection_starts_at_zero(solver, images):
+  """With the anchor projections Flax's init gives, the outputs do not depend on
+  the anchor, whatever the other weights."""
+  _, params, apply = solver
+  initial = initial_leaves(tiny_config("metric_solver"), "anchor_proj_")
+  assert len(initial) == 16  # a kernel and a bias, 4 levels, 2 heads
+  params = with_leaves(params, initial)
+  a = apply({"params": params}, images, jnp.array([0, 0]))
+  b = apply({"params": params}, images, jnp.array([5, 7]))
   for key in a:
     np.testing.assert_array_equal(np.asarray(a[key]), np.asarray(b[key]), err_msg=key)
 
@@ -192,23 +200,20 @@ def test_bad_configs_and_inputs(one_head_params):
 
 
 @pytest.fixture(scope="module")
-def film_initial_params():
+def film_initial_scales():
   # Both implementations share one parameter tree, so one init serves both.
-  return init_params(tiny_config(anchor_conditioning="film"), jax.random.key(5, impl="rbg"))
+  return initial_leaves(tiny_config(anchor_conditioning="film"), "anchor_scale_", seed=5)
 
 
 @pytest.mark.parametrize("impl", ["reference", "cpu"])
-def test_film_starts_as_add(solver, images, impl, film_initial_params):
+def test_film_starts_as_add(solver, images, impl, film_initial_scales):
   """FiLM conditioning with its initial scale (a zero kernel, a unit bias) is
   the additive conditioning, whatever the shifts: the same outputs from the
   same other parameters (the solver's anchor projections are non-zero)."""
   _, params, _ = solver
   film = tiny_config(anchor_conditioning="film", impl=impl)
-  fresh = film_initial_params
-  film_params = flax.core.unfreeze(jax.tree.map(lambda x: x, params))
-  for head in ("near_head", "far_head"):
-    for i in range(4):
-      film_params[head][f"anchor_scale_{i}"] = fresh[head][f"anchor_scale_{i}"]
+  assert len(film_initial_scales) == 16  # a kernel and a bias, 4 levels, 2 heads
+  film_params = with_leaves(leaves_like(film, params), film_initial_scales)
   idx = jnp.array([1, 2])
   want = build_model(tiny_config(impl=impl)).apply({"params": params}, images, idx)
   got = build_model(film).apply({"params": film_params}, images, idx)

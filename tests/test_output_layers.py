@@ -105,7 +105,7 @@ def test_gradients_match_autodiff_of_the_whole_map(shape, stages, channels, n, b
   d_out = jnp.asarray(rng.normal(size=shape[:1] + stages[-1].size + (n,)), jnp.float32)
   in_bands = lambda x, c, o: output_layers.output_layers(x, stages, c, o, banded(band_bytes))
   ours = jax.jit(lambda *a: jax.vjp(in_bands, *a)[1](d_out))(x, convs, outputs)
-  theirs = jax.vjp(lambda x, c, o: whole_map(x, stages, c, o), x, convs, outputs)[1](d_out)
+  theirs = jax.jit(lambda *a: jax.vjp(lambda x, c, o: whole_map(x, stages, c, o), *a)[1](d_out))(x, convs, outputs)
   for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs)):
     assert a.shape == b.shape and a.dtype == b.dtype
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
