@@ -1,0 +1,105 @@
+"""The test suite's cost: wall and CPU time of `make test-fast`'s (or `make
+test`'s) pytest command, and where the time goes (jax tracing, lowering and
+XLA compiling, by test file). Prints one JSON object.
+
+  .venv/bin/python bench/suite_cost.py [--tier fast|all] [--workers 2] [--top 15] [--out FILE]
+
+CPU is user + system time of pytest and every process it starts. The per-test
+seconds come from bench/suite_cost_plugin.py, loaded into each worker.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import os
+import platform
+import re
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _children_cpu() -> float:
+  usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+  return usage.ru_utime + usage.ru_stime
+
+
+def _versions() -> dict:
+  import jax
+  import jaxlib
+  return dict(python=platform.python_version(), jax=jax.__version__, jaxlib=jaxlib.__version__)
+
+
+def _commit() -> str:
+  done = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True)
+  dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
+                         capture_output=True, text=True).stdout.strip()
+  return done.stdout.strip() + ("+changes" if dirty else "")
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("--tier", choices=("fast", "all"), default="fast")
+  parser.add_argument("--workers", type=int, default=2, help="pytest-xdist workers; 0: one process")
+  parser.add_argument("--top", type=int, default=15, help="how many files and tests to list")
+  parser.add_argument("--out", help="also write the JSON here")
+  args = parser.parse_args()
+
+  stats = tempfile.mkdtemp(prefix="msjax_suite_")
+  command = [sys.executable, "-m", "pytest", "-q", "-p", "suite_cost_plugin", "-p", "no:cacheprovider"]
+  if args.workers:
+    command += ["-n", str(args.workers), "--dist", "loadfile"]
+  if args.tier == "fast":
+    command += ["-m", "not slow"]
+  command.append("tests")
+  env = dict(os.environ, HF_HUB_OFFLINE="1", MSJAX_SUITE_STATS=stats,
+             PYTHONPATH=os.pathsep.join(filter(None, [os.path.join(REPO, "bench"), os.environ.get("PYTHONPATH")])))
+  cpu, start = _children_cpu(), time.monotonic()
+  done = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True)
+  wall, cpu = time.monotonic() - start, _children_cpu() - cpu
+
+  tests: dict[str, dict] = {}
+  for name in os.listdir(stats):
+    with open(os.path.join(stats, name)) as f:
+      tests.update(json.load(f))
+  by_file = collections.defaultdict(lambda: collections.Counter())
+  phases = collections.Counter()
+  for node, entry in tests.items():
+    file_name = node.split("::")[0]
+    by_file[file_name]["seconds"] += entry["seconds"]
+    for phase in ("trace", "lower", "compile"):
+      by_file[file_name][phase] += entry[phase][1]
+      phases[f"{phase}_s"] += entry[phase][1]
+      phases[f"{phase}_count"] += entry[phase][0]
+  summary = re.findall(r"(\d+) (passed|failed|error|errors|skipped|deselected)", done.stdout[-2000:])
+
+  def rounded(counter):
+    return {k: round(v, 1) for k, v in counter.items()}
+
+  result = dict(
+      tier=args.tier, workers=args.workers, commit=_commit(), machine=dict(
+          cpus=os.cpu_count(), processor=platform.processor() or platform.machine(), system=platform.platform()),
+      versions=_versions(), command=" ".join(command[1:]), returncode=done.returncode,
+      tests={kind: int(n) for n, kind in summary}, wall_s=round(wall, 1), cpu_s=round(cpu, 1),
+      test_seconds=round(sum(e["seconds"] for e in tests.values()), 1), jax=rounded(phases),
+      slowest_files=[dict(file=f, **rounded(c)) for f, c in
+                     sorted(by_file.items(), key=lambda kv: -kv[1]["seconds"])[:args.top]],
+      slowest_tests=[dict(test=n, seconds=round(e["seconds"], 1)) for n, e in
+                     sorted(tests.items(), key=lambda kv: -kv[1]["seconds"])[:args.top]])
+  text = json.dumps(result, indent=1)
+  print(text)
+  if args.out:
+    with open(args.out, "w") as f:
+      f.write(text + "\n")
+  if done.returncode != 0:
+    sys.exit(f"bench/suite_cost.py: pytest exited {done.returncode}:\n{done.stdout[-3000:]}")
+
+
+if __name__ == "__main__":
+  main()
