@@ -1,9 +1,11 @@
 """A pytest plugin for bench/suite_cost.py: per test, the seconds jax spent
 tracing, lowering and compiling (jax.monitoring's duration events) and the
-test's own setup + call + teardown time, written as JSON when pytest ends."""
+test's own setup + call + teardown time, written as JSON by each process that
+runs tests when pytest ends."""
 
 import json
 import os
+import time
 
 import jax
 import pytest
@@ -31,18 +33,16 @@ jax.monitoring.register_event_duration_secs_listener(_on_duration)
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
-  _current[0] = item.nodeid
+  # Timed here, in the process that runs the test (an xdist controller sees its reports too).
+  _current[0], start = item.nodeid, time.perf_counter()
   yield
+  _entry(item.nodeid)["seconds"] += time.perf_counter() - start
   _current[0] = "(between tests)"
-
-
-def pytest_runtest_logreport(report):
-  _entry(report.nodeid)["seconds"] += report.duration
 
 
 def pytest_unconfigure(config):
   folder = os.environ.get("MSJAX_SUITE_STATS")
-  if folder:
+  if folder and _tests:
     worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
     with open(os.path.join(folder, f"{worker}.json"), "w") as f:
       json.dump(_tests, f)
