@@ -8,8 +8,9 @@ the CPU kernels' C++, or repeats a whole-model check that the fast tier
 already makes once: at more grids, dtypes, remat policies or implementations,
 other corruptions of a checkpoint, other configs of a family (the longest
 calls of `pytest --durations`). So the fast tier still compiles the tiny
-model's init, forward (both implementations, float32 and bfloat16), predictor
-and export once each.
+model's forward (both implementations, float32 and bfloat16), one train step,
+a predictor and an export, and Flax's init of the leaves whose initial values
+it checks.
 A file may mark its own tests with `@pytest.mark.slow`;
 files that do not are marked here, by file and test name, in `SLOW`.
 """

@@ -15,19 +15,7 @@ from msjax.train import state as state_lib
 from msjax.train import step as step_lib
 
 from random_weights import random_params
-
-
-def batch(seed, nan=False):
-  rng = np.random.default_rng(seed)
-  depth = rng.uniform(0.3, 150.0, (4, 28, 28)).astype(np.float32)
-  depth[:, :4] = np.inf  # sky
-  # float32 images in [0, 255] (normalize_images takes them as it takes uint8):
-  # a NaN goes in without another compilation.
-  image = rng.integers(0, 256, (4, 28, 28, 3)).astype(np.float32)
-  if nan:
-    image[2, 3, 4, 1] = np.nan
-  return dict(image=image, depth=depth, valid=rng.uniform(size=(4, 28, 28)) > 0.1,
-              index=np.arange(4 * seed, 4 * seed + 4))
+from training_run import random_batch
 
 
 def test_good_steps_update_and_a_nan_batch_is_skipped():
@@ -48,7 +36,7 @@ def test_good_steps_update_and_a_nan_batch_is_skipped():
   losses = []
   for seed in range(2):
     before = jax.device_get(state.params)
-    state, metrics = train_step(state, parallel.global_batch(batch(seed), mesh))
+    state, metrics = train_step(state, parallel.global_batch(random_batch(seed, size=4), mesh))
     losses.append(float(metrics["loss"]))
     assert bool(metrics["finite"]) and int(state.step) == seed + 1
     moved = [not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(state.params))]
@@ -56,7 +44,7 @@ def test_good_steps_update_and_a_nan_batch_is_skipped():
   assert np.isfinite(losses).all() and losses[0] != losses[1]
 
   before = jax.device_get((state.params, state.opt_state))
-  state, metrics = train_step(state, parallel.global_batch(batch(2, nan=True), mesh))
+  state, metrics = train_step(state, parallel.global_batch(random_batch(2, size=4, nan=True), mesh))
   after = jax.device_get((state.params, state.opt_state))
   assert all(np.asarray(a).tobytes() == np.asarray(b).tobytes()
              for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after)))

@@ -42,24 +42,6 @@ def test_mesh_and_batch_size_errors_say_what_is_wrong():
     parallel.initialize_distributed(coordinator="localhost:1234")
 
 
-def _batches():
-  """Two good global batches and a third with one NaN pixel.
-
-  Images are float32 in [0, 255] (normalize_images takes them as it takes
-  uint8), so a NaN can be injected without another compilation.
-  """
-  rng = np.random.default_rng(0)
-  batches = []
-  for step in range(3):
-    depth = rng.uniform(0.3, 150.0, (8, 28, 28)).astype(np.float32)
-    depth[:, :4] = np.inf  # sky
-    valid = rng.uniform(size=(8, 28, 28)) > 0.1
-    image = rng.integers(0, 256, (8, 28, 28, 3)).astype(np.float32)
-    batches.append(dict(image=image, depth=depth, valid=valid, index=np.arange(step * 8, step * 8 + 8)))
-  batches[2]["image"][5, 3, 4, 1] = np.nan
-  return batches
-
-
 def _worker(out_path):
   import jax
   import ml_collections
@@ -86,7 +68,7 @@ def _worker(out_path):
                                                   image_size=(28, 28), min_size_to_shard=512)
     state = jax.device_put(initial, shardings)
     train_step = step_lib.jit_train_step(step_lib.train_step_fn(loss_fn, optimizer), mesh, shardings)
-    good, nan = _batches()[:2], _batches()[2]
+    good, nan = [training_run.random_batch(0), training_run.random_batch(1)], training_run.random_batch(2, nan=True)
     for i, batch in enumerate(good):
       state, metrics = train_step(state, parallel.global_batch(batch, mesh))
       results[f"{name}/loss{i}"] = np.asarray(metrics["loss"])

@@ -113,3 +113,18 @@ def assert_params_close(got: dict, want: dict):
   assert diff <= 1e-5 * norm, (diff, norm)
   for key in want:
     assert np.linalg.norm(got[key] - want[key]) <= 1e-3 * np.linalg.norm(want[key]), key
+
+
+def random_batch(seed: int, size: int = 8, side: int = 28, nan: bool = False) -> dict:
+  """A global training batch: images, depths with a sky band, a valid mask and
+  example indices `seed * size + [0, size)`. Images are float32 in [0, 255]
+  (normalize_images takes them as it takes uint8), so `nan` puts one NaN pixel
+  in example 2 without another compilation."""
+  rng = np.random.default_rng(seed)
+  depth = rng.uniform(0.3, 150.0, (size, side, side)).astype(np.float32)
+  depth[:, :4] = np.inf  # sky
+  valid = rng.uniform(size=(size, side, side)) > 0.1
+  image = rng.integers(0, 256, (size, side, side, 3)).astype(np.float32)
+  if nan:
+    image[2, 3, 4, 1] = np.nan
+  return dict(image=image, depth=depth, valid=valid, index=np.arange(seed * size, seed * size + size))
