@@ -1,4 +1,4 @@
-"""The optimizer, the per-example anchor draw and the training configs (no compilation)."""
+"""The optimizer, the per-example anchor draw, the train state and the training configs (no whole-model compilation)."""
 
 import importlib.util
 import json
@@ -251,3 +251,28 @@ def test_init_from_takes_the_named_subtrees_and_checks_shapes(tmp_path):
   checkpoint.save_model(tmp_path / "other", saved, {"name": "metric_solver"})
   with pytest.raises(ValueError, match=r"\['near_head'\]\['w'\] has shape \(5,\), the model wants \(3,\)"):
     state_lib.load_initial_params(state, shardings, tmp_path / "other")
+
+
+def test_a_fresh_state_traces_the_model_init_once_and_is_sharded_as_the_abstract_one():
+  import flax.linen as nn
+
+  traces = []
+
+  class Traced(nn.Module):  # counts its traces: the init's Python runs once per trace
+    @nn.compact
+    def __call__(self, images, anchor_index):
+      traces.append(images.shape)
+      return nn.Dense(3)(images.mean(axis=(1, 2)))
+
+  model, model_config = Traced(), {"name": "metric_solver"}
+  optimizer, _ = optimizer_lib.make_optimizer(
+      ml_collections.ConfigDict(dict(lr=1e-3, grad_clip_norm=1.0, weight_decay=0.01)), total_steps=10)
+  mesh = parallel.make_mesh(1, 1, devices=jax.devices()[:1])
+  state, shardings = state_lib.create_train_state(model, model_config, optimizer, mesh, seed=0, image_size=(14, 14))
+  assert traces == [(1, 14, 14, 3)]
+  abstract, abstract_shardings = state_lib.abstract_train_state(model, model_config, optimizer, mesh, seed=0,
+                                                                image_size=(14, 14))
+  assert jax.tree.structure(state) == jax.tree.structure(abstract)
+  for x, want, sharding in zip(jax.tree.leaves(state), jax.tree.leaves(abstract), jax.tree.leaves(shardings)):
+    assert (x.shape, x.dtype, x.sharding) == (want.shape, want.dtype, want.sharding) and sharding == want.sharding
+  assert state.params["Dense_0"]["kernel"].shape == (3, 3) and float(jnp.abs(state.params["Dense_0"]["kernel"]).sum()) > 0

@@ -75,8 +75,10 @@ def _initial_state(config, workdir, checkpoints, data_iterator, model, optimizer
   """
   model_config = config.model
   corrupt = []
-  for start in sorted(checkpoints.all_steps(), reverse=True):
+  steps = sorted(checkpoints.all_steps(), reverse=True)
+  if steps:
     abstract, shardings = abstract_train_state(model, model_config, optimizer, mesh, **init_args)
+  for start in steps:
     try:
       saved = checkpoints.saved_config(start)
       _check_resume_config(config, saved, workdir)

@@ -58,7 +58,11 @@ def abstract_train_state(model, model_config, optimizer, mesh, *, seed: int, ima
   Params and optimizer state follow the fsdp rule (parallel.tree_shardings);
   the scalars are replicated. A resumed run restores straight into this.
   """
-  abstract = jax.eval_shape(_init_fn(model, model_config, optimizer, image_size), *_keys(seed))
+  return _abstract(_init_fn(model, model_config, optimizer, image_size), _keys(seed), mesh, min_size_to_shard)
+
+
+def _abstract(init, keys, mesh, min_size_to_shard: int) -> tuple[TrainState, TrainState]:
+  abstract = jax.eval_shape(init, *keys)
   shardings = parallel.tree_shardings(abstract, mesh, min_size_to_shard)
   abstract = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract, shardings)
   return abstract, shardings
@@ -69,14 +73,14 @@ def create_train_state(model, model_config, optimizer, mesh, *, seed: int, image
   """A fresh TrainState initialized in place on the mesh, and its shardings.
 
   One jit with the output shardings of `abstract_train_state`, so no host
-  ever holds the whole model.
+  ever holds the whole model. The shapes and the jit see one init function,
+  so jax traces the model's init once for both.
   """
-  _, shardings = abstract_train_state(model, model_config, optimizer, mesh, seed=seed, image_size=image_size,
-                                      min_size_to_shard=min_size_to_shard)
-  init = jax.jit(_init_fn(model, model_config, optimizer, image_size), out_shardings=shardings)
-  keys = _keys(seed)
+  init, keys = _init_fn(model, model_config, optimizer, image_size), _keys(seed)
+  _, shardings = _abstract(init, keys, mesh, min_size_to_shard)
   options = xla_options.fast_compile_options(xla_options.mesh_platform(mesh))  # it runs once
-  return init.lower(*keys).compile(compiler_options=options)(*keys), shardings
+  jitted = jax.jit(init, out_shardings=shardings)
+  return jitted.lower(*keys).compile(compiler_options=options)(*keys), shardings
 
 
 def load_initial_params(state: TrainState, shardings: TrainState, directory: str,
