@@ -2,10 +2,15 @@
 test`'s) pytest command, and where the time goes (jax tracing, lowering and
 XLA compiling, by test file). Prints one JSON object.
 
-  .venv/bin/python bench/suite_cost.py [--tier fast|all] [--workers 2] [--top 15] [--out FILE]
+  .venv/bin/python bench/suite_cost.py [--tier fast|all] [--workers 2] [--cache cold|warm]
+                                       [--top 15] [--out FILE]
 
 CPU is user + system time of pytest and every process it starts. The per-test
-seconds come from bench/suite_cost_plugin.py, loaded into each worker.
+seconds come from bench/suite_cost_plugin.py, loaded into each worker. The
+tests' persistent compilation cache (tests/conftest.py) starts empty, as in a
+clean clone (`--cache cold`), or filled by a run of the same tier first
+(`--cache warm`: a rerun after an edit that changes no program; the filling
+run's wall and CPU time are `cache_fill_run`).
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import os
 import platform
 import re
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -47,11 +53,13 @@ def main():
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--tier", choices=("fast", "all"), default="fast")
   parser.add_argument("--workers", type=int, default=2, help="pytest-xdist workers; 0: one process")
+  parser.add_argument("--cache", choices=("cold", "warm"), default="cold",
+                      help="the tests' compilation cache empty, or filled by a run of the tier first")
   parser.add_argument("--top", type=int, default=15, help="how many files and tests to list")
   parser.add_argument("--out", help="also write the JSON here")
   args = parser.parse_args()
 
-  stats = tempfile.mkdtemp(prefix="msjax_suite_")
+  stats, cache = tempfile.mkdtemp(prefix="msjax_suite_"), tempfile.mkdtemp(prefix="msjax_suite_cache_")
   command = [sys.executable, "-m", "pytest", "-q", "-p", "suite_cost_plugin", "-p", "no:cacheprovider"]
   if args.workers:
     command += ["-n", str(args.workers), "--dist", "loadfile"]
@@ -59,10 +67,22 @@ def main():
     command += ["-m", "not slow"]
   command.append("tests")
   env = dict(os.environ, HF_HUB_OFFLINE="1", MSJAX_SUITE_STATS=stats,
+             MSJAX_TEST_JAX_CACHE=os.path.join(cache, "jax"),
              PYTHONPATH=os.pathsep.join(filter(None, [os.path.join(REPO, "bench"), os.environ.get("PYTHONPATH")])))
+  fill = None
+  if args.cache == "warm":
+    cpu, start = _children_cpu(), time.monotonic()
+    fill_stats = tempfile.mkdtemp(prefix="msjax_suite_fill_")
+    filled = subprocess.run(command, cwd=REPO, env=dict(env, MSJAX_SUITE_STATS=fill_stats), capture_output=True,
+                            text=True)
+    fill = dict(wall_s=round(time.monotonic() - start, 1), cpu_s=round(_children_cpu() - cpu, 1))
+    if filled.returncode != 0:
+      sys.exit(f"bench/suite_cost.py: the run that fills the cache exited {filled.returncode}:\n"
+               f"{filled.stdout[-3000:]}")
   cpu, start = _children_cpu(), time.monotonic()
   done = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True)
   wall, cpu = time.monotonic() - start, _children_cpu() - cpu
+  shutil.rmtree(cache, ignore_errors=True)
 
   tests: dict[str, dict] = {}
   for name in os.listdir(stats):
@@ -83,7 +103,8 @@ def main():
     return {k: round(v, 1) for k, v in counter.items()}
 
   result = dict(
-      tier=args.tier, workers=args.workers, commit=_commit(), machine=dict(
+      tier=args.tier, workers=args.workers, cache=args.cache, cache_fill_run=fill, commit=_commit(),
+      machine=dict(
           cpus=os.cpu_count(), processor=platform.processor() or platform.machine(), system=platform.platform()),
       versions=_versions(), command=" ".join(command[1:]), returncode=done.returncode,
       tests={kind: int(n) for n, kind in summary}, wall_s=round(wall, 1), cpu_s=round(cpu, 1),

@@ -13,9 +13,29 @@ a predictor and an export, and Flax's init of the leaves whose initial values
 it checks.
 A file may mark its own tests with `@pytest.mark.slow`;
 files that do not are marked here, by file and test name, in `SLOW`.
+
+Every test process, and every train.py / eval.py process a test starts, shares
+one persistent XLA compilation cache, JAX_CACHE: a program that several
+processes compile (the tiny train step of each train.py run) is compiled by
+the first, and a rerun compiles only the programs that changed (reading a
+program back is several times faster than compiling it; the measured times
+are in docs/BENCHMARKS.md). A clean clone starts empty; a folder
+grown past CACHE_MAX_BYTES is emptied when a run starts. MSJAX_TEST_JAX_CACHE
+names another folder; an empty value turns the cache off (each run's train.py
+processes then share a temporary one).
 """
 
+import os
+import shutil
+
+import jax
 import pytest
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+JAX_CACHE = os.environ.get("MSJAX_TEST_JAX_CACHE", os.path.join(REPO, ".cache", "jax"))
+# jax's own eviction (jax_compilation_cache_max_size) rescans the folder at each
+# write, which costs more than it saves at thousands of small programs.
+CACHE_MAX_BYTES = 4 << 30
 
 # File name -> test-name substrings that mark a test slow ("" marks the whole file).
 SLOW = {
@@ -55,6 +75,20 @@ SLOW = {
 
 def pytest_configure(config):
   config.addinivalue_line("markers", "slow: left out by `make test-fast` (see tests/conftest.py)")
+  if not JAX_CACHE:
+    return
+  if not hasattr(config, "workerinput") and _folder_bytes(JAX_CACHE) > CACHE_MAX_BYTES:
+    shutil.rmtree(JAX_CACHE)  # before any xdist worker starts
+  jax.config.update("jax_compilation_cache_dir", JAX_CACHE)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+  jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def _folder_bytes(path: str) -> int:
+  if not os.path.isdir(path):
+    return 0
+  with os.scandir(path) as entries:
+    return sum(entry.stat().st_size for entry in entries if entry.is_file())
 
 
 def is_slow(file_name: str, test_name: str) -> bool:
@@ -69,5 +103,5 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(scope="session")
 def cache_dir(tmp_path_factory):
-  """One persistent JAX compilation cache for every train.py / eval.py process of the run."""
-  return tmp_path_factory.getbasetemp() / "jax_compilation_cache"
+  """The persistent JAX compilation cache of the train.py / eval.py processes tests start."""
+  return JAX_CACHE or tmp_path_factory.getbasetemp() / "jax_compilation_cache"

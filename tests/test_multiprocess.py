@@ -32,17 +32,16 @@ def _metrics(workdir):
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
+def runs(tmp_path_factory, cache_dir):
   root = tmp_path_factory.mktemp("multiprocess")
-  cache = tmp_path_factory.getbasetemp() / "jax_compilation_cache"
   config = training_run.write_tiny_config(root)
   one, two = root / "one_process", root / "two_processes"
   coordinator = f"--coordinator=localhost:{_free_port()}"
   # All three processes at once: the two halves must meet at their collectives anyway.
-  processes = [training_run.start(config, one, *MESH, devices=8, cache_dir=cache)]
+  processes = [training_run.start(config, one, *MESH, devices=8, cache_dir=cache_dir)]
   processes += [
       training_run.start(config, two, *MESH, coordinator, "--num_processes=2", f"--process_id={i}",
-                         devices=4, cache_dir=cache, log_path=f"{two}.{i}.log")
+                         devices=4, cache_dir=cache_dir, log_path=f"{two}.{i}.log")
       for i in range(2)
   ]
   codes = [p.wait(timeout=900) for p in processes]

@@ -173,12 +173,12 @@ def test_eval_errors_are_one_line(tmp_path, model_dir):
 
 
 @pytest.mark.slow
-def test_train_init_from_a_one_head_into_metric_solver_is_one_line(tmp_path):
+def test_train_init_from_a_one_head_into_metric_solver_is_one_line(tmp_path, cache_dir):
   import training_run
   one_head = tmp_path / "one_head"
   save_tiny_checkpoint(one_head, name="one_head", seed=1)
   config = training_run.write_tiny_config(tmp_path)
   rc, out = training_run.run(config, tmp_path / "w", f"--config.init_from={one_head}",
-                             cache_dir=tmp_path / "cache")
+                             cache_dir=cache_dir)
   assert rc == 1, training_run.output_tail(out)
   assert "Traceback" not in out and f"init_from {one_head}" in out, training_run.output_tail(out)

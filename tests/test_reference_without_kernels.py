@@ -59,13 +59,13 @@ SCRIPT = textwrap.dedent("""
 
 
 @pytest.mark.parametrize("impl", ["reference", "auto"])
-def test_train_and_predict_without_msjax_kernels(tmp_path, impl):
+def test_train_and_predict_without_msjax_kernels(tmp_path, impl, cache_dir):
   config_path = write_tiny_config(tmp_path)
   script = tmp_path / "without_kernels.py"
   script.write_text(SCRIPT)
   workdir = tmp_path / "run"
   proc = subprocess.run([sys.executable, str(script), config_path, str(workdir), TRAIN, impl],
-                        cwd=REPO, env=environment(1, tmp_path / "cache"), capture_output=True,
+                        cwd=REPO, env=environment(1, cache_dir), capture_output=True,
                         text=True, timeout=900)
   assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
   line = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")][-1]

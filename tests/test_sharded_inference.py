@@ -14,6 +14,8 @@ import tempfile
 import numpy as np
 import pytest
 
+import training_run
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 # (name, anchor, flip_tta) for each call; every call sees the same images.
 CALLS = (("auto", "auto", False), ("fixed", 10.0, True))
@@ -74,9 +76,9 @@ def child(out_path):
 
 
 @pytest.mark.slow  # a process with 8 devices and a dozen compiles
-def test_sharded_predictor_equals_one_device_predictor(tmp_path):
+def test_sharded_predictor_equals_one_device_predictor(tmp_path, cache_dir):
   out = tmp_path / "depths.npz"
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu",
+  env = dict(os.environ, **training_run.cache_environment(cache_dir), XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu",
              HF_HUB_OFFLINE="1", PYTHONPATH=os.pathsep.join([HERE, os.path.dirname(HERE)]))
   run = subprocess.run([sys.executable, __file__, str(out)], env=env, capture_output=True, text=True,
                        timeout=900)
@@ -104,14 +106,14 @@ def test_sharded_predictor_equals_one_device_predictor(tmp_path):
 
 
 @pytest.mark.slow  # two eval.py processes
-def test_eval_py_on_a_mesh_writes_the_one_device_results(tmp_path):
+def test_eval_py_on_a_mesh_writes_the_one_device_results(tmp_path, cache_dir):
   """eval.py over 8 CPU devices, parameters split over fsdp=2, scores what one device scores."""
   sys.path.insert(0, HERE)
   from inference_fixtures import INPUT_SIZE, save_tiny_checkpoint
   save_tiny_checkpoint(tmp_path / "ckpt")
   results = {}
   for name, devices, mesh in (("one", 1, []), ("mesh", 8, ["--mesh_data=4", "--mesh_fsdp=2"])):
-    env = dict(os.environ, HF_HUB_OFFLINE="1", JAX_PLATFORMS="cpu",
+    env = dict(os.environ, **training_run.cache_environment(cache_dir), HF_HUB_OFFLINE="1", JAX_PLATFORMS="cpu",
                XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
     run = subprocess.run(
         [sys.executable, "eval.py", "--config=configs/eval.py:benchmark=synthetic", f"--checkpoint={tmp_path / 'ckpt'}",

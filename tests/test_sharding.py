@@ -93,9 +93,9 @@ def _worker(out_path):
 
 
 @pytest.fixture(scope="module")
-def mesh_results(tmp_path_factory):
+def mesh_results(tmp_path_factory, cache_dir):
   out = tmp_path_factory.mktemp("sharding") / "results.npz"
-  env = dict(os.environ, JAX_PLATFORMS="cpu",
+  env = dict(os.environ, **training_run.cache_environment(cache_dir), JAX_PLATFORMS="cpu",
              XLA_FLAGS="--xla_force_host_platform_device_count=8 --xla_backend_optimization_level=0")
   done = subprocess.run([sys.executable, os.path.abspath(__file__), str(out)], env=env, capture_output=True,
                         text=True, timeout=900)

@@ -77,11 +77,6 @@ def test_metrics_rows_past_the_resumed_step_are_dropped(tmp_path):
   assert rows[-1]["loss"] == 40.0 and rows[2]["loss"] == 3.0
 
 
-@pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory):
-  return tmp_path_factory.getbasetemp() / "jax_compilation_cache"
-
-
 @pytest.mark.slow
 def test_a_second_train_py_on_a_workdir_refuses_and_the_first_finishes(tmp_path, cache_dir):
   config = training_run.write_tiny_config(tmp_path)

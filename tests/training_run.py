@@ -1,9 +1,9 @@
 """Helpers of the training tests: train.py in subprocesses on a tiny config, parameter comparison.
 
 A subprocess per run: each sets its own fake CPU device count, and a real
-process boundary is what resuming and preemption are about. Runs of one
-pytest session share a persistent compilation cache, and compile with LLVM
-optimizations off, so a tiny model compiles in seconds.
+process boundary is what resuming and preemption are about. The runs share
+the tests' persistent compilation cache (tests/conftest.py), and compile with
+LLVM optimizations off, so a tiny model compiles in seconds.
 """
 
 import os
@@ -57,17 +57,16 @@ def write_tiny_config(directory) -> str:
   return path
 
 
+def cache_environment(cache_dir) -> dict:
+  """The variables that give a process the tests' persistent compilation cache
+  (tests/conftest.py), keeping every program it compiles."""
+  return dict(JAX_COMPILATION_CACHE_DIR=str(cache_dir), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+              JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+
+
 def environment(devices: int, cache_dir) -> dict:
-  env = dict(os.environ)
-  env.update(
-      XLA_FLAGS=f"--xla_force_host_platform_device_count={devices} --xla_backend_optimization_level=0",
-      JAX_PLATFORMS="cpu",
-      HF_HUB_OFFLINE="1",
-      JAX_COMPILATION_CACHE_DIR=str(cache_dir),
-      JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-      JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
-  )
-  return env
+  return dict(os.environ, **cache_environment(cache_dir), JAX_PLATFORMS="cpu", HF_HUB_OFFLINE="1",
+              XLA_FLAGS=f"--xla_force_host_platform_device_count={devices} --xla_backend_optimization_level=0")
 
 
 def command(config_path, workdir, *overrides) -> list:
