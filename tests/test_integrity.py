@@ -182,6 +182,8 @@ def test_eval_refuses_a_corrupt_checkpoint_in_one_line(corrupt, tmp_path):
                           capture_output=True, text=True, cwd=REPO, timeout=600,
                           env=dict(os.environ, JAX_PLATFORMS="cpu", HF_HUB_OFFLINE="1"))
   assert result.returncode == 1, result.stderr[-2000:]
-  # No traceback through msjax (asyncio may print one of its own as the interpreter exits).
-  assert not re.search(r'File "[^"]*(msjax|eval\.py)', result.stderr), result.stderr[-2000:]
+  # No traceback through msjax or eval.py (asyncio may print orbax's own as the interpreter
+  # exits). Frames by path: a checkout named msjax has its .venv's frames under msjax/ too.
+  msjax_frame = rf'File "({re.escape(os.path.join(REPO, "msjax", ""))}|{re.escape(os.path.join(REPO, "eval.py"))}")'
+  assert not re.search(msjax_frame, result.stderr), result.stderr[-2000:]
   assert re.search(_expected_line(root, pattern), result.stderr), result.stderr[-2000:]
