@@ -121,7 +121,10 @@ def test_tiny_film_agrees():
   config = tiny_config(anchor_conditioning="film")
   params = random_params(config, seed=3)
   assert_outputs_agree(config, params, images((42, 56), batch=2, seed=3))
-  assert_gradients_agree(config, params, images((42, 56), batch=2, seed=4))
+  # Not seed 4: there a ReLU's input in the far head's refinenet2 lay within 1e-6 of 0, so
+  # float32 rounding chose the side, and the gradient of every layer before it moved by 1.4e-2
+  # (as much as adding 1e-6 to that conv's bias moves the reference's).
+  assert_gradients_agree(config, params, images((42, 56), batch=2, seed=5))
 
 
 @pytest.mark.slow
