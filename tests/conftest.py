@@ -23,6 +23,11 @@ are in docs/BENCHMARKS.md). A clean clone starts empty; a folder
 grown past CACHE_MAX_BYTES is emptied when a run starts. MSJAX_TEST_JAX_CACHE
 names another folder; an empty value turns the cache off (each run's train.py
 processes then share a temporary one).
+
+Every test process compiles with training_run.FAST_COMPILE (LLVM's
+optimizations off; the HLO is the same) unless XLA_FLAGS already sets the
+optimization level. It goes into os.environ before jax starts its backend, so
+the processes a test starts inherit it.
 """
 
 import os
@@ -30,6 +35,11 @@ import shutil
 
 import jax
 import pytest
+
+import training_run
+
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {training_run.FAST_COMPILE}".strip()
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 JAX_CACHE = os.environ.get("MSJAX_TEST_JAX_CACHE", os.path.join(REPO, ".cache", "jax"))

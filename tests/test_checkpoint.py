@@ -13,6 +13,8 @@ import pytest
 
 from msjax import checkpoint
 
+import training_run
+
 
 def _params(seed=0):
   rng = np.random.default_rng(seed)
@@ -108,7 +110,7 @@ def test_load_model_reads_params_saved_sharded_over_other_devices(tmp_path):
       params = {{'kernel': jax.device_put(kernel, NamedSharding(mesh, P('fsdp', None)))}}
       checkpoint.save_model({str(tmp_path)!r}, params, {{'name': 'one_head'}}, step=3)
   """)
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+  env = dict(os.environ, XLA_FLAGS=training_run.xla_flags(4), JAX_PLATFORMS="cpu")
   subprocess.run([sys.executable, "-c", script], check=True, env=env, timeout=300)
   params, config = checkpoint.load_model(tmp_path)
   np.testing.assert_array_equal(np.asarray(params["kernel"]), np.arange(48, dtype=np.float32).reshape(8, 6))

@@ -21,6 +21,7 @@ from msjax.kernels import library
 from msjax.kernels.model import conv, output_layers
 from msjax.kernels.model.attention import token_attention
 from msjax.kernels.options import KernelOptions
+import training_run
 from test_conv import numpy_kernel_gradient
 
 # Skipped only where the CPU (or MSJAX_CPU_KERNELS=0) rules the kernels out;
@@ -216,7 +217,7 @@ def test_a_batch_sharded_jit_runs_the_kernels_on_each_devices_part():
   """Over 2 CPU devices: each runs the kernels on its half of the batch (no
   all-gather of qkv), and the output and qkv's gradient stay sharded, with
   the same values."""
-  done = _fresh_process(_SHARDED, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+  done = _fresh_process(_SHARDED, XLA_FLAGS=training_run.xla_flags(2), JAX_PLATFORMS="cpu")
   forward, backward, gathered, sharded, diff = done.stdout.split()
   assert (forward, backward, gathered, sharded) == ("1", "1", "False", "True"), done.stdout
   assert float(diff) < 1e-5
@@ -514,7 +515,7 @@ def test_a_batch_sharded_conv_gradient_runs_the_kernel_on_each_devices_part():
   """Over 2 CPU devices: each runs the kernels on its own images (the
   forward and the input gradient with the whole kernel), and their kernel
   gradients are summed by one all-reduce: x is never gathered."""
-  done = _fresh_process(_SHARDED_CONV, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+  done = _fresh_process(_SHARDED_CONV, XLA_FLAGS=training_run.xla_flags(2), JAX_PLATFORMS="cpu")
   count, forward_count, gathered, reduced, diff = done.stdout.split()
   assert (count, forward_count, gathered, reduced) == ("1", "2", "False", "True"), done.stdout
   assert float(diff) < 1e-3

@@ -18,6 +18,7 @@ import pytest
 from msjax import checkpoint, checksums, cli
 from msjax.inference import Predictor
 from inference_fixtures import INPUT_SIZE, save_tiny_checkpoint
+import training_run
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -134,7 +135,7 @@ kernel = np.arange(48, dtype=np.float32).reshape(8, 6)
 params = {{'kernel': jax.device_put(kernel, NamedSharding(mesh, P('fsdp', None)))}}
 checkpoint.save_model({str(tmp_path)!r}, params, {{'name': 'one_head'}}, step=3)
 """
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+  env = dict(os.environ, XLA_FLAGS=training_run.xla_flags(4), JAX_PLATFORMS="cpu")
   subprocess.run([sys.executable, "-c", script], check=True, env=env, timeout=300)
   record = checksums.read_checksums(str(tmp_path / "3"))
   shards = record["arrays"]["params"]["['kernel']"]["shards"]

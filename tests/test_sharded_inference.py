@@ -78,7 +78,7 @@ def child(out_path):
 @pytest.mark.slow  # a process with 8 devices and a dozen compiles
 def test_sharded_predictor_equals_one_device_predictor(tmp_path, cache_dir):
   out = tmp_path / "depths.npz"
-  env = dict(os.environ, **training_run.cache_environment(cache_dir), XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu",
+  env = dict(os.environ, **training_run.cache_environment(cache_dir), XLA_FLAGS=training_run.xla_flags(8), JAX_PLATFORMS="cpu",
              HF_HUB_OFFLINE="1", PYTHONPATH=os.pathsep.join([HERE, os.path.dirname(HERE)]))
   run = subprocess.run([sys.executable, __file__, str(out)], env=env, capture_output=True, text=True,
                        timeout=900)
@@ -114,7 +114,7 @@ def test_eval_py_on_a_mesh_writes_the_one_device_results(tmp_path, cache_dir):
   results = {}
   for name, devices, mesh in (("one", 1, []), ("mesh", 8, ["--mesh_data=4", "--mesh_fsdp=2"])):
     env = dict(os.environ, **training_run.cache_environment(cache_dir), HF_HUB_OFFLINE="1", JAX_PLATFORMS="cpu",
-               XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+               XLA_FLAGS=training_run.xla_flags(devices))
     run = subprocess.run(
         [sys.executable, "eval.py", "--config=configs/eval.py:benchmark=synthetic", f"--checkpoint={tmp_path / 'ckpt'}",
          f"--workdir={tmp_path / name}", f"--input_size={INPUT_SIZE}", "--limit=3", "--noprogress", *mesh],

@@ -96,7 +96,7 @@ def _worker(out_path):
 def mesh_results(tmp_path_factory, cache_dir):
   out = tmp_path_factory.mktemp("sharding") / "results.npz"
   env = dict(os.environ, **training_run.cache_environment(cache_dir), JAX_PLATFORMS="cpu",
-             XLA_FLAGS="--xla_force_host_platform_device_count=8 --xla_backend_optimization_level=0")
+             XLA_FLAGS=training_run.xla_flags(8))
   done = subprocess.run([sys.executable, os.path.abspath(__file__), str(out)], env=env, capture_output=True,
                         text=True, timeout=900)
   assert done.returncode == 0, done.stderr[-4000:]
@@ -160,7 +160,7 @@ def test_models_run_on_auto_axes_and_say_so_on_explicit_ones():
   unsharded on the same mesh with Auto axes (two fake CPU devices)."""
   code = _MESH_KINDS.format(tests=os.path.dirname(os.path.abspath(__file__)))
   done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                        env={**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+                        env={**os.environ, "XLA_FLAGS": training_run.xla_flags(2),
                              "JAX_PLATFORMS": "cpu"})
   auto, explicit = done.stdout.strip().splitlines()
   assert auto.startswith("Auto ") and float(auto.split()[1]) < 1e-5, done.stdout

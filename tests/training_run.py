@@ -16,6 +16,11 @@ import numpy as np
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TRAIN = os.path.join(REPO, "train.py")
+# LLVM's optimizations of XLA:CPU's programs, off: they multiply the compile
+# time of programs that tests run once on tiny inputs. XLA's own (HLO) passes
+# still run, so a test compiles the program a user runs, its machine code
+# less optimized. tests/conftest.py sets it for every test process.
+FAST_COMPILE = "--xla_backend_optimization_level=0"
 
 TINY_CONFIG = textwrap.dedent("""
     import ml_collections
@@ -64,9 +69,15 @@ def cache_environment(cache_dir) -> dict:
               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
 
 
+def xla_flags(devices: int) -> str:
+  """XLA_FLAGS of a test's subprocess: `devices` fake CPU devices, compiled as
+  every test compiles (FAST_COMPILE)."""
+  return f"--xla_force_host_platform_device_count={devices} {FAST_COMPILE}"
+
+
 def environment(devices: int, cache_dir) -> dict:
   return dict(os.environ, **cache_environment(cache_dir), JAX_PLATFORMS="cpu", HF_HUB_OFFLINE="1",
-              XLA_FLAGS=f"--xla_force_host_platform_device_count={devices} --xla_backend_optimization_level=0")
+              XLA_FLAGS=xla_flags(devices))
 
 
 def command(config_path, workdir, *overrides) -> list:
