@@ -49,6 +49,24 @@ def _commit() -> str:
   return done.stdout.strip() + ("+changes" if dirty else "")
 
 
+def _run(command: list, env: dict) -> tuple[subprocess.CompletedProcess, float, float, dict]:
+  """One pytest run: its process, wall and CPU seconds, and the plugin's
+  per-test entries (node id -> seconds and jax phases)."""
+  stats = tempfile.mkdtemp(prefix="msjax_suite_")
+  try:
+    cpu, start = _children_cpu(), time.monotonic()
+    done = subprocess.run(command, cwd=REPO, env=dict(env, MSJAX_SUITE_STATS=stats), capture_output=True,
+                          text=True)
+    wall, cpu = time.monotonic() - start, _children_cpu() - cpu
+    tests = {}
+    for name in os.listdir(stats):
+      with open(os.path.join(stats, name)) as f:
+        tests.update(json.load(f))
+  finally:
+    shutil.rmtree(stats, ignore_errors=True)
+  return done, wall, cpu, tests
+
+
 def main():
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument("--tier", choices=("fast", "all"), default="fast")
@@ -59,35 +77,27 @@ def main():
   parser.add_argument("--out", help="also write the JSON here")
   args = parser.parse_args()
 
-  stats, cache = tempfile.mkdtemp(prefix="msjax_suite_"), tempfile.mkdtemp(prefix="msjax_suite_cache_")
   command = [sys.executable, "-m", "pytest", "-q", "-p", "suite_cost_plugin", "-p", "no:cacheprovider"]
   if args.workers:
     command += ["-n", str(args.workers), "--dist", "loadfile"]
   if args.tier == "fast":
     command += ["-m", "not slow"]
   command.append("tests")
-  env = dict(os.environ, HF_HUB_OFFLINE="1", MSJAX_SUITE_STATS=stats,
-             MSJAX_TEST_JAX_CACHE=os.path.join(cache, "jax"),
+  cache = tempfile.mkdtemp(prefix="msjax_suite_cache_")
+  env = dict(os.environ, HF_HUB_OFFLINE="1", MSJAX_TEST_JAX_CACHE=os.path.join(cache, "jax"),
              PYTHONPATH=os.pathsep.join(filter(None, [os.path.join(REPO, "bench"), os.environ.get("PYTHONPATH")])))
   fill = None
-  if args.cache == "warm":
-    cpu, start = _children_cpu(), time.monotonic()
-    fill_stats = tempfile.mkdtemp(prefix="msjax_suite_fill_")
-    filled = subprocess.run(command, cwd=REPO, env=dict(env, MSJAX_SUITE_STATS=fill_stats), capture_output=True,
-                            text=True)
-    fill = dict(wall_s=round(time.monotonic() - start, 1), cpu_s=round(_children_cpu() - cpu, 1))
-    if filled.returncode != 0:
-      sys.exit(f"bench/suite_cost.py: the run that fills the cache exited {filled.returncode}:\n"
-               f"{filled.stdout[-3000:]}")
-  cpu, start = _children_cpu(), time.monotonic()
-  done = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True)
-  wall, cpu = time.monotonic() - start, _children_cpu() - cpu
-  shutil.rmtree(cache, ignore_errors=True)
+  try:
+    if args.cache == "warm":
+      filled, wall, cpu, _ = _run(command, env)
+      fill = dict(wall_s=round(wall, 1), cpu_s=round(cpu, 1))
+      if filled.returncode != 0:
+        sys.exit(f"bench/suite_cost.py: the run that fills the cache exited {filled.returncode}:\n"
+                 f"{filled.stdout[-3000:]}")
+    done, wall, cpu, tests = _run(command, env)
+  finally:
+    shutil.rmtree(cache, ignore_errors=True)
 
-  tests: dict[str, dict] = {}
-  for name in os.listdir(stats):
-    with open(os.path.join(stats, name)) as f:
-      tests.update(json.load(f))
   by_file = collections.defaultdict(lambda: collections.Counter())
   phases = collections.Counter()
   for node, entry in tests.items():
