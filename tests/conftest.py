@@ -27,7 +27,8 @@ processes then share a temporary one).
 Every test process compiles with training_run.FAST_COMPILE (LLVM's
 optimizations off; the HLO is the same) unless XLA_FLAGS already sets the
 optimization level. It goes into os.environ before jax starts its backend, so
-the processes a test starts inherit it.
+the processes a test starts inherit it; those that set XLA_FLAGS of their own
+take the same level from training_run.xla_flags.
 """
 
 import os

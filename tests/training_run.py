@@ -2,11 +2,13 @@
 
 A subprocess per run: each sets its own fake CPU device count, and a real
 process boundary is what resuming and preemption are about. The runs share
-the tests' persistent compilation cache (tests/conftest.py), and compile with
-LLVM optimizations off, so a tiny model compiles in seconds.
+the tests' persistent compilation cache (tests/conftest.py), and compile at
+the tests' optimization level (LLVM's off: FAST_COMPILE), so a tiny model
+compiles in seconds.
 """
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -70,9 +72,10 @@ def cache_environment(cache_dir) -> dict:
 
 
 def xla_flags(devices: int) -> str:
-  """XLA_FLAGS of a test's subprocess: `devices` fake CPU devices, compiled as
-  every test compiles (FAST_COMPILE)."""
-  return f"--xla_force_host_platform_device_count={devices} {FAST_COMPILE}"
+  """XLA_FLAGS of a test's subprocess: `devices` fake CPU devices, at the
+  optimization level of this process's XLA_FLAGS (FAST_COMPILE where they name none)."""
+  level = re.search(r"--xla_backend_optimization_level=\S+", os.environ.get("XLA_FLAGS", ""))
+  return f"--xla_force_host_platform_device_count={devices} {level.group(0) if level else FAST_COMPILE}"
 
 
 def environment(devices: int, cache_dir) -> dict:
