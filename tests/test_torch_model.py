@@ -16,6 +16,7 @@ Head outputs are compared as max |msjax - torch| / max |msjax| (near and far lie
 in (0, 1), logits cross zero); depth in metres per pixel, |a - b| / a.
 """
 
+import functools
 import math
 
 import jax
@@ -176,22 +177,29 @@ CONFIGS = {
 
 @pytest.fixture(scope="module", params=list(CONFIGS))
 def exported(request, tmp_path_factory):
+  """(config, params, the exported torch model, its outputs on `images(size)`)."""
   config = CONFIGS[request.param]()
   params = random_params(config, seed=0)
   path = export(tmp_path_factory.mktemp(request.param), params, config)
-  return config, params, torch_model.MetricSolverTorch.from_pretrained(path)
+  torch_net = torch_model.MetricSolverTorch.from_pretrained(path)
+
+  @functools.cache
+  def torch_outputs(size):
+    # Once per size: both msjax implementations are compared with the same torch run.
+    with torch.no_grad():
+      return {k: v.numpy() for k, v in torch_net.forward_all_anchors(to_torch(images(size))).items()}
+
+  return config, params, torch_net, torch_outputs
 
 
 @pytest.mark.parametrize("impl", ("reference", "cpu"))
 @pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
 def test_metric_solver_matches_msjax(exported, size, impl):
-  config, params, torch_net = exported
+  config, params, torch_net, torch_outputs = exported
   model = build_model(config, impl=impl)
-  x = images(size)
   want = jax.tree.map(np.asarray, jax.jit(
-      lambda p, x: model.apply({"params": p}, x, method="multi_anchor"))(params, x))
-  with torch.no_grad():
-    got = {k: v.numpy() for k, v in torch_net.forward_all_anchors(to_torch(x)).items()}
+      lambda p, x: model.apply({"params": p}, x, method="multi_anchor"))(params, images(size)))
+  got = torch_outputs(size)
   for key in ("near", "mask_logit", "far"):
     assert got[key].shape == (1, len(config.anchors), *size)
     assert max_rel(want[key], got[key]) <= TOL, key
