@@ -9,6 +9,7 @@ interpolation happens; at 364x518 msjax is compared with transformers run with
 interpolation (msjax's default).
 """
 
+import functools
 import math
 
 import jax
@@ -59,6 +60,20 @@ def hf_model():
   return model
 
 
+@pytest.fixture(scope="module")
+def hf_reference(hf_model):
+  """hf_forward(hf_model, images_of(size)), with transformers' or (official=True)
+  the official position interpolation: once each, for both implementations."""
+  @functools.cache
+  def reference(size, official=False):
+    with pytest.MonkeyPatch.context() as patch:
+      if official:
+        embeddings = hf_model.backbone.embeddings
+        patch.setattr(embeddings, "interpolate_pos_encoding", official_interpolate_pos_encoding(embeddings, 0, 0))
+      return hf_forward(hf_model, images_of(size))
+  return reference
+
+
 def hf_forward(model, images):
   """(four normed patch-token features [B, N, D], depth [B, H, W]) in numpy."""
   with torch.no_grad():
@@ -94,12 +109,11 @@ def assert_same(ours, ref):
 
 @pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
-def test_hf_parity(hf_model, size, impl):
+def test_hf_parity(hf_model, hf_reference, size, impl):
   params, config = dav2.params_from_hf(hf_model.state_dict(), relative=False, max_depth=MAX_DEPTH)
   assert config.encoder == "vits"
   config.interpolate_offset = 0.0  # what transformers computes
-  images = images_of(size)
-  assert_same(msjax_forward(params, config, images, impl), hf_forward(hf_model, images))
+  assert_same(msjax_forward(params, config, images_of(size), impl), hf_reference(size))
 
 
 def official_state_dict(hf_model):
@@ -143,15 +157,12 @@ def official_state_dict(hf_model):
 
 
 @pytest.mark.parametrize("impl", IMPLS)
-def test_official_format_parity(hf_model, monkeypatch, impl):
+def test_official_format_parity(hf_model, hf_reference, impl):
   state_dict = official_state_dict(hf_model)
   params, config = dav2.params_from_dav2_official(state_dict, relative=False, max_depth=MAX_DEPTH)
   assert config.interpolate_offset == 0.1
-  embeddings = hf_model.backbone.embeddings
-  monkeypatch.setattr(embeddings, "interpolate_pos_encoding",
-                      official_interpolate_pos_encoding(embeddings, 0, 0))
-  images = images_of((364, 518))
-  assert_same(msjax_forward(params, config, images, impl), hf_forward(hf_model, images))
+  size = (364, 518)
+  assert_same(msjax_forward(params, config, images_of(size), impl), hf_reference(size, official=True))
   # And back: the exported state_dict is the official one.
   exported = dav2.to_official_state_dict(params)
   assert sorted(exported) == sorted(state_dict)
