@@ -9,6 +9,8 @@ gradient at 518x518 sums 268k products per entry, and the two forms sum them
 in another order (the CPU kernel in cache-sized chunks). Random weights with every leaf
 non-zero (tests/random_weights.py), so the anchor projections and the mask
 conv count too. The tiny config runs at three grids; ViT-S at 518x518 is slow.
+Both forms' Flax inits draw the same values, which is what lets msjax
+initialize every model through the reference form.
 """
 
 import flax
@@ -18,7 +20,7 @@ import numpy as np
 import pytest
 
 from msjax import losses
-from msjax.models import build_model, model_config, tiny_config
+from msjax.models import build_model, initializer_module, model_config, tiny_config
 
 from random_weights import random_params
 
@@ -125,6 +127,23 @@ def test_tiny_film_agrees():
   # float32 rounding chose the side, and the gradient of every layer before it moved by 1.4e-2
   # (as much as adding 1e-6 to that conv's bias moves the reference's).
   assert_gradients_agree(config, params, images((42, 56), batch=2, seed=5))
+
+
+@pytest.mark.slow
+def test_every_impl_initializes_the_same_params():
+  """Flax's own init of the CPU form draws what msjax's initializers (the
+  reference form's init: models.initializer_module) draw, bit for bit. One
+  program makes both trees. (FiLM's projections are the same module in both.)"""
+  config = tiny_config()
+  model = build_model(config, impl="cpu")
+  assert model.impl == "cpu" and initializer_module(model).impl == "reference"
+  args = (jnp.zeros((1, 28, 28, 3)), jnp.zeros((1,), jnp.int32))
+  init = lambda key: (model.init(key, *args)["params"], initializer_module(model).init(key, *args)["params"])
+  want, got = map(flax.traverse_util.flatten_dict, jax.jit(init)(jax.random.PRNGKey(7)))
+  assert sorted(got) == sorted(want)
+  for path, leaf in want.items():
+    assert got[path].dtype == leaf.dtype, path
+    np.testing.assert_array_equal(np.asarray(got[path]), np.asarray(leaf), err_msg=str(path))
 
 
 @pytest.mark.slow

@@ -87,6 +87,19 @@ def build_model(model_config, impl: str | None = None, devices=None):
   raise ValueError(f"model config name {name!r}: expected 'metric_solver' or 'one_head'")
 
 
+def initializer_module(model):
+  """The module whose `init` makes `model`'s parameters: `model` in its
+  reference form.
+
+  Flax's `init` runs the forward to create the parameters. Every impl has the
+  same ones (names, shapes and initializers, so the same values:
+  tests/test_impl_parity.py), and the reference form traces in about half the
+  time of the CPU form, which traces both branches of each per-platform
+  choice. The forward's values are dropped, so nothing else changes.
+  """
+  return model if model.impl == "reference" else model.clone(impl="reference")
+
+
 def _init_args(model_config, image_size):
   images = jnp.zeros((1, *image_size, 3), jnp.float32)
   return (images, jnp.zeros((1,), jnp.int32)) if model_config["name"] == "metric_solver" else (images,)
@@ -94,7 +107,7 @@ def _init_args(model_config, image_size):
 
 def param_shapes(model_config):
   """The `params` tree of a config as ShapeDtypeStructs: traced, nothing computed."""
-  model = build_model(model_config)
+  model = initializer_module(build_model(model_config))
   return jax.eval_shape(model.init, jax.random.key(0), *_init_args(model_config, (14, 14)))["params"]
 
 
@@ -109,7 +122,7 @@ def init_params(model_config, rng, image_size=(14, 14)):
   bit for bit (LLVM contracts multiply-adds differently).
   """
   args = _init_args(model_config, image_size)
-  init = jax.jit(build_model(model_config).init).lower(rng, *args)
+  init = jax.jit(initializer_module(build_model(model_config)).init).lower(rng, *args)
   return init.compile(compiler_options=xla_options.fast_compile_options())(rng, *args)["params"]
 
 

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import logging
 
-from msjax import checkpoint, parallel, xla_options
+from msjax import checkpoint, models, parallel, xla_options
 
 
 @flax.struct.dataclass
@@ -33,6 +33,7 @@ class TrainState:
 def init_params(model, model_config, rng, image_size) -> Any:
   """The model's `params` collection for images of `image_size` (H, W)."""
   images = jnp.zeros((1, *image_size, 3), jnp.float32)
+  model = models.initializer_module(model)
   if model_config["name"] == "metric_solver":
     return model.init(rng, images, jnp.zeros((1,), jnp.int32))["params"]
   return model.init(rng, images)["params"]
