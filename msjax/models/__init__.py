@@ -97,7 +97,9 @@ def initializer_module(model):
   time of the CPU form, which traces both branches of each per-platform
   choice. The forward's values are dropped, so nothing else changes.
   """
-  return model if model.impl == "reference" else model.clone(impl="reference")
+  if getattr(model, "impl", "reference") == "reference":  # or a module with one form only
+    return model
+  return model.clone(impl="reference")
 
 
 def _init_args(model_config, image_size):
