@@ -1,6 +1,6 @@
 """Tiny random-weight models and checkpoints for the inference, predict and eval tests.
 
-Parameters are drawn in NumPy from the shapes `jax.eval_shape` gives, which
+Parameters are drawn in NumPy from the shapes `models.param_shapes` gives, which
 is far cheaper than compiling `model.init`; every weight is non-zero (the
 anchor projections too), so different anchors give different outputs.
 """
@@ -23,10 +23,7 @@ def tiny_model_config(name="metric_solver"):
 
 def random_params(model_config, seed=0):
   """A params tree for `model_config`: kernels ~ N(0, 1/fan_in), norms at 1, the rest N(0, 0.1^2)."""
-  model = models.build_model(model_config)
-  images = np.zeros((1, INPUT_SIZE, INPUT_SIZE, 3), np.float32)
-  args = (images, np.zeros((1,), np.int32)) if model_config.name == "metric_solver" else (images,)
-  shapes = jax.eval_shape(model.init, jax.random.PRNGKey(0), *args)["params"]
+  shapes = models.param_shapes(model_config)
   rng = np.random.default_rng(seed)
 
   def draw(path, leaf):
