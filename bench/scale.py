@@ -265,10 +265,7 @@ def build_program(args, config):
     flops = 3 * _model_forward_flops(forward, abstract.params, images, anchor_idx)
     return step, (abstract, batch_args), flops
 
-  # Traced with the topology's model (models.param_shapes would build this host's form).
-  init_args = (jnp.zeros((1, 14, 14, 3), jnp.float32),)
-  init_args += (jnp.zeros((1,), jnp.int32),) if model_config["name"] == "metric_solver" else ()
-  params = jax.eval_shape(model.init, jax.random.key(0), *init_args)["params"]
+  params = models.param_shapes(model_config)  # traced through the reference form, as a TPU runs
   param_shardings = parallel.tree_shardings(params, mesh, min_size)
   params = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), params, param_shardings)
   x = sds((batch, height, width, 3), jnp.float32)

@@ -12,7 +12,8 @@ import torch
 from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
 
 from msjax.cli import main as msjax_main
-from msjax.models import ANCHORS, build_model, count_params, model_config, param_shapes, tiny_config
+from msjax.models import (ANCHORS, build_model, count_params, initializer_module, model_config, param_shapes,
+                          tiny_config)
 
 from random_weights import random_params
 
@@ -41,7 +42,7 @@ def initial_leaves(config, prefix, seed=0):
   """{path: value} of the leaves of a real Flax `model.init` whose module name
   starts with `prefix`. The jit returns only those, so XLA drops every other
   initializer: compiling a whole init is what made these tests slow."""
-  model = build_model(config)
+  model = initializer_module(build_model(config))
   args = (jnp.zeros((1, 14, 14, 3)), jnp.zeros((1,), jnp.int32))
 
   def init(rng):
