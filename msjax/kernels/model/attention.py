@@ -97,7 +97,7 @@ def token_attention(qkv, heads: int, options: KernelOptions = KernelOptions()):
   backward as well. `options` (msjax/kernels/options.py): msjax's kernels or
   XLA's forms, and XLA's per head or batched over heads.
   """
-  return _token_attention(qkv, heads, options)
+  return _token_attention_traced_once(qkv, heads, options)
 
 
 def _split_heads(qkv, heads):  # [B, N, 3 * width] -> 3 x [B, heads, N, head_dim]
@@ -207,3 +207,5 @@ def _token_attention_bwd(heads, options, residuals, d_out):
 
 
 _token_attention.defvjp(_token_attention_fwd, _token_attention_bwd)
+# Traced once per shapes, not once per block (conv.py's _conv2d_traced_once).
+_token_attention_traced_once = jax.jit(_token_attention, static_argnums=(1, 2))

@@ -175,6 +175,11 @@ def _conv2d_bwd(padding, in_loop, options, residuals, dy):
 
 
 conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
+# A jitted function is traced once per argument shapes (and so is its
+# gradient), and the DPT heads call the same conv on the same shapes many
+# times: two heads, two residual units a block. Inside the caller's jit, XLA
+# inlines it: the compiled program is the same (docs/BENCHMARKS.md).
+_conv2d_traced_once = jax.jit(conv2d, static_argnums=(2, 3, 4))
 
 
 def convolve(x, kernel, padding: Padding, options: KernelOptions = KernelOptions()):
@@ -182,7 +187,7 @@ def convolve(x, kernel, padding: Padding, options: KernelOptions = KernelOptions
   over channels (faster on XLA:CPU, forward and gradients)."""
   if kernel.shape[:2] == (1, 1) and padding == ((0, 0), (0, 0)):
     return jnp.einsum("bhwc,cd->bhwd", x, kernel[0, 0])
-  return conv2d(x, kernel, padding, False, options)
+  return _conv2d_traced_once(x, kernel, padding, False, options)
 
 
 def _parameters(module: nn.Module, kernel_size, in_channels: int, features: int, use_bias: bool):

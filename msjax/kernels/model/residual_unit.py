@@ -56,11 +56,12 @@ def _unit_bwd(options, plain_vjp, d_out):
 
 
 _unit.defvjp(_unit_fwd, _unit_bwd)
+_unit_traced_once = jax.jit(_unit, static_argnums=5)  # traced once per shapes (conv.py's _conv2d_traced_once)
 
 
 def residual_unit(x, k1, b1, k2, b2, options: KernelOptions = KernelOptions()):
   """`plain(...)`'s values; its forward fused on CPU where the kernel runs
   and `options.fused_residual_unit`."""
   if cpu_conv.fused_supported(x, k1, PAD, options) and all(a.dtype == x.dtype for a in (k1, b1, k2, b2)):
-    return _unit(x, k1, b1, k2, b2, options)
+    return _unit_traced_once(x, k1, b1, k2, b2, options)
   return plain(x, k1, b1, k2, b2, options)
