@@ -102,7 +102,9 @@ def initializer_module(model):
   return model.clone(impl="reference")
 
 
-def _init_args(model_config, image_size):
+def init_inputs(model_config, image_size):
+  """The inputs `init` runs the model on: zero images `[1, H, W, 3]` for
+  `image_size` (H, W), and a Metric-Solver's anchor index `[1]`."""
   images = jnp.zeros((1, *image_size, 3), jnp.float32)
   return (images, jnp.zeros((1,), jnp.int32)) if model_config["name"] == "metric_solver" else (images,)
 
@@ -110,7 +112,7 @@ def _init_args(model_config, image_size):
 def param_shapes(model_config):
   """The `params` tree of a config as ShapeDtypeStructs: traced, nothing computed."""
   model = initializer_module(build_model(model_config))
-  return jax.eval_shape(model.init, jax.random.key(0), *_init_args(model_config, (14, 14)))["params"]
+  return jax.eval_shape(model.init, jax.random.key(0), *init_inputs(model_config, (14, 14)))["params"]
 
 
 def init_params(model_config, rng, image_size=(14, 14)):
@@ -123,7 +125,7 @@ def init_params(model_config, rng, image_size=(14, 14)):
   once. The values agree with an optimized build's to float32 rounding, not
   bit for bit (LLVM contracts multiply-adds differently).
   """
-  args = _init_args(model_config, image_size)
+  args = init_inputs(model_config, image_size)
   init = jax.jit(initializer_module(build_model(model_config)).init).lower(rng, *args)
   return init.compile(compiler_options=xla_options.fast_compile_options())(rng, *args)["params"]
 

@@ -32,11 +32,7 @@ class TrainState:
 
 def init_params(model, model_config, rng, image_size) -> Any:
   """The model's `params` collection for images of `image_size` (H, W)."""
-  images = jnp.zeros((1, *image_size, 3), jnp.float32)
-  model = models.initializer_module(model)
-  if model_config["name"] == "metric_solver":
-    return model.init(rng, images, jnp.zeros((1,), jnp.int32))["params"]
-  return model.init(rng, images)["params"]
+  return models.initializer_module(model).init(rng, *models.init_inputs(model_config, image_size))["params"]
 
 
 def _init_fn(model, model_config, optimizer, image_size):
