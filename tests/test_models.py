@@ -106,6 +106,21 @@ def test_parameter_tree_names():
   assert {"patch_embed", "cls_token", "pos_embed", "blocks_0", "norm"} <= set(params["pretrained"])
 
 
+def test_param_shapes_follow_the_config_contents():
+  """param_shapes traces once per config contents: a config changed in place
+  gets the tree of its new contents, and a caller's edits to a returned tree
+  stay in that caller's copy."""
+  config = tiny_config("metric_solver")
+  first = param_shapes(config)
+  shape = first["anchor_embedding"]["embedding"].shape
+  assert shape[0] == len(config.anchors) > 3
+  first["anchor_embedding"] = None
+  config.anchors = config.anchors[:3]
+  assert param_shapes(config)["anchor_embedding"]["embedding"].shape == (3, shape[1])
+  config.anchors = tiny_config("metric_solver").anchors
+  assert param_shapes(config)["anchor_embedding"]["embedding"].shape == shape
+
+
 def test_anchor_projection_starts_at_zero(solver, images):
   """With the anchor projections Flax's init gives, the outputs do not depend on
   the anchor, whatever the other weights."""

@@ -7,6 +7,9 @@ reference networks (TPU, GPU) or their CPU form (msjax/models/impl.py).
 
 from __future__ import annotations
 
+import functools
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -110,9 +113,28 @@ def init_inputs(model_config, image_size):
 
 
 def param_shapes(model_config):
-  """The `params` tree of a config as ShapeDtypeStructs: traced, nothing computed."""
-  model = initializer_module(build_model(model_config))
-  return jax.eval_shape(model.init, jax.random.key(0), *init_inputs(model_config, (14, 14)))["params"]
+  """The `params` tree of a config as ShapeDtypeStructs: traced, nothing computed.
+
+  The tree depends on the config's contents alone, so it is traced once per
+  contents in a process (loading, converting or drawing parameters for one
+  config repeatedly traces the model once); each call returns its own tree.
+  """
+  config = model_config.to_dict() if hasattr(model_config, "to_dict") else dict(model_config)
+  contents = json.dumps(config, sort_keys=True, default=_json_number)
+  return jax.tree.map(lambda leaf: leaf, _traced_param_shapes(contents))
+
+
+def _json_number(value):
+  if isinstance(value, np.generic):
+    return value.item()
+  raise TypeError(f"model config value {value!r} of type {type(value).__name__} is not a JSON value")
+
+
+@functools.lru_cache(maxsize=16)
+def _traced_param_shapes(config_json: str):
+  config = json.loads(config_json)  # build_model reads lists as it reads tuples
+  model = initializer_module(build_model(config))
+  return jax.eval_shape(model.init, jax.random.key(0), *init_inputs(config, (14, 14)))["params"]
 
 
 def init_params(model_config, rng, image_size=(14, 14)):
