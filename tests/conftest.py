@@ -42,6 +42,15 @@ import training_run
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {training_run.FAST_COMPILE}".strip()
 
+# A jitted function that closes over arrays bakes them into its program as
+# constants: closed-over model parameters make a program of tens or hundreds
+# of MB to lower, compile, hash and write to the cache. Tests (and msjax) pass
+# them as arguments; a program capturing more than this fails its test
+# (pytest_configure turns jax's warning into an error). The reference form's
+# resizes are NumPy interpolation matrices by design, a few MB at 518 pixels.
+CAPTURED_CONSTANTS_MAX_BYTES = 16 << 20
+jax.config.update("jax_captured_constants_warn_bytes", CAPTURED_CONSTANTS_MAX_BYTES)
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 JAX_CACHE = os.environ.get("MSJAX_TEST_JAX_CACHE", os.path.join(REPO, ".cache", "jax"))
 # jax's own eviction (jax_compilation_cache_max_size) rescans the folder at each
@@ -86,6 +95,7 @@ SLOW = {
 
 def pytest_configure(config):
   config.addinivalue_line("markers", "slow: left out by `make test-fast` (see tests/conftest.py)")
+  config.addinivalue_line("filterwarnings", "error:A large amount of constants were captured:UserWarning")
   if not JAX_CACHE:
     return
   if not hasattr(config, "workerinput") and _folder_bytes(JAX_CACHE) > CACHE_MAX_BYTES:

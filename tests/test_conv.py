@@ -63,12 +63,14 @@ def test_conv2d_value_and_gradients_match_xla(shape):
   padding = ((1, 1), (1, 1))
   if shape[0] == 2:  # make sure this case exercises the chunked kernel gradient
     assert shape[1] * shape[2] >= DEFAULT.min_chunks * conv._chunk_rows(3 * shape[-1], DEFAULT.chunk_bytes)
-  ours, ours_vjp = jax.vjp(lambda x, k: conv.conv2d(x, k, padding), x, kernel)
+  ours = conv.conv2d(x, kernel, padding)
   theirs, theirs_vjp = jax.vjp(lambda x, k: xla_conv(x, k, padding), x, kernel)
   # The forward is msjax's Winograd kernel on CPU (F(4x4, 3x3) at 98 columns,
   # F(2x2, 3x3) at 6): its own rounding, ~1e-5 of the largest value at most.
   np.testing.assert_allclose(ours, theirs, rtol=0, atol=2e-5 * float(jnp.max(jnp.abs(theirs))))
-  for a, b in zip(jax.jit(ours_vjp)(dy), theirs_vjp(dy)):
+  # One program for the forward and backward: a jitted `ours_vjp` would take x in as a constant.
+  ours_gradients = jax.jit(lambda x, k, dy: jax.vjp(lambda x, k: conv.conv2d(x, k, padding), x, k)[1](dy))
+  for a, b in zip(ours_gradients(x, kernel, dy), theirs_vjp(dy)):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
 
 

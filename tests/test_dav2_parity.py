@@ -86,11 +86,11 @@ def msjax_forward(params, config, images, impl):
   model = build_model(config, impl=impl)
 
   @jax.jit
-  def run(x):
+  def run(params, x):  # params an argument: closed over, they would be ~90 MB of constants in the program
     feats = model.apply({"params": params}, x, method=lambda m, x: m.pretrained(x))
     return feats, model.apply({"params": params}, x)["depth"]
 
-  feats, depth = run(jnp.asarray(images))
+  feats, depth = run(params, jnp.asarray(images))
   return [np.asarray(f).reshape(f.shape[0], -1, f.shape[-1]) for f in feats], np.asarray(depth)
 
 

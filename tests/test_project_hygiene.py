@@ -1,5 +1,6 @@
 """The project as a newcomer meets it: a short README, a project that speaks
-only of itself, and a `make test-fast` that leaves the slow tests out."""
+only of itself, a `make test-fast` that leaves the slow tests out, and tests
+whose programs do not bake large arrays in as constants."""
 
 import re
 import shlex
@@ -81,3 +82,17 @@ def test_make_test_fast_leaves_out_exactly_the_slow_tests():
     assert not conftest.is_slow(Path(file_name).name, test_name), node
   # Each kind of mark left some test out, and the sample keeps fast tests too.
   assert deselected >= 3 and selected > deselected
+
+
+def test_a_program_that_closes_over_large_arrays_fails_its_test():
+  """conftest's guard: more than CAPTURED_CONSTANTS_MAX_BYTES of arrays closed
+  over by a jitted function (baked into its program) is an error, not a warning."""
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+  import pytest
+
+  table = jnp.asarray(np.ones(conftest.CAPTURED_CONSTANTS_MAX_BYTES // 4 + 1, np.float32))
+  with pytest.raises(UserWarning, match="A large amount of constants were captured"):
+    jax.jit(lambda i: table[i])(0)
+  assert float(jax.jit(lambda t, i: t[i])(table, 0)) == 1.0  # as an argument it is no constant
