@@ -22,7 +22,14 @@ program back is several times faster than compiling it; the measured times
 are in docs/BENCHMARKS.md). A clean clone starts empty; a folder
 grown past CACHE_MAX_BYTES is emptied when a run starts. MSJAX_TEST_JAX_CACHE
 names another folder; an empty value turns the cache off (each run's train.py
-processes then share a temporary one).
+processes then share a temporary one). The cache keys leave out the Python
+object id that jax's custom_partitioning puts in each sharded program
+(`jax_remove_custom_partitioning_ptr_from_cache_key`; in the processes tests
+start too: training_run.cache_environment), so a multi-device program with
+the CPU kernels is read back like any other; msjax/kernels/batched.py names
+each kernel in its custom call instead. It is set for tests only: the flag
+is global to a process, and a user's own custom_partitioning ops may have
+nothing else that tells them apart.
 
 Every test process compiles with training_run.FAST_COMPILE (LLVM's
 optimizations off; the HLO is the same) unless XLA_FLAGS already sets the
@@ -103,6 +110,7 @@ def pytest_configure(config):
   jax.config.update("jax_compilation_cache_dir", JAX_CACHE)
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
   jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+  jax.config.update("jax_remove_custom_partitioning_ptr_from_cache_key", True)
 
 
 def _folder_bytes(path: str) -> int:

@@ -2,7 +2,10 @@
 conv forward, direct and Winograd, and kernel gradient): values against NumPy, the model's use of them against
 XLA's ops, sharded jits, and the fallback where they cannot be built."""
 
+import functools
+import importlib.util
 import os
+import pathlib
 import re
 import subprocess
 import sys
@@ -223,8 +226,8 @@ def test_a_batch_sharded_jit_runs_the_kernels_on_each_devices_part():
   assert float(diff) < 1e-5
 
 
-def _fresh_process(code, **env):
-  return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+def _fresh_process(code, *args, **env):
+  return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
                         env={**os.environ, **env}, check=True)
 
 
@@ -519,6 +522,82 @@ def test_a_batch_sharded_conv_gradient_runs_the_kernel_on_each_devices_part():
   count, forward_count, gathered, reduced, diff = done.stdout.split()
   assert (count, forward_count, gathered, reduced) == ("1", "2", "False", "True"), done.stdout
   assert float(diff) < 1e-3
+
+
+_CACHED_TWICE = """
+import os, sys, jax, jax.numpy as jnp, numpy as np
+from jax import lax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from msjax.kernels import conv
+cache = sys.argv[1]
+jax.config.update("jax_compilation_cache_dir", cache)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+jax.config.update("jax_remove_custom_partitioning_ptr_from_cache_key", True)
+mesh = Mesh(np.array(jax.devices()), ("data",))
+rng = np.random.default_rng(0)
+x, dy = rng.normal(size=(2, 8, 8, 2)).astype(np.float32), rng.normal(size=(2, 8, 8, 16)).astype(np.float32)
+sharded = [jax.device_put(a, NamedSharding(mesh, P("data"))) for a in (x, dy)]
+
+def program(padding):
+  def kernel_gradient(x, dy):  # one name for both: the module name is part of the key
+    return conv.kernel_gradient(x, dy, (3, 3, 2, 16), padding)
+  return jax.jit(kernel_gradient)
+
+for padding in (((1, 1), (1, 1)), ((0, 2), (0, 2))):
+  forward = lambda k: lax.conv_general_dilated(x, k, (1, 1), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"))
+  want = jax.vjp(forward, np.zeros((3, 3, 2, 16), np.float32))[1](dy)[0]
+  print(float(jnp.abs(program(padding)(*sharded) - want).max() / jnp.abs(want).max()))
+print(sum(name.startswith("jit_kernel_gradient") for name in os.listdir(cache)))
+"""
+
+
+@needs_kernels
+def test_sharded_programs_of_two_kernel_attributes_keep_two_cache_entries(tmp_path):
+  """The tests' compilation cache leaves the partitioner's Python object id
+  out of the key (tests/conftest.py), so the key must see the kernel another
+  way: two 2-device programs that differ only in the conv kernel gradient's
+  padding attribute (same shapes) are two cache entries, and the second runs
+  its own kernel, not one read back for the first."""
+  done = _fresh_process(_CACHED_TWICE, str(tmp_path / "cache"), XLA_FLAGS=training_run.xla_flags(2),
+                        JAX_PLATFORMS="cpu")
+  first, second, entries = done.stdout.split()
+  assert float(first) < 1e-5 and float(second) < 1e-5, done.stdout
+  assert entries == "2", done.stdout
+
+
+def test_kernel_names_follow_the_static_arguments_and_the_source(tmp_path):
+  """What a sharded program's custom call is named by (batched.kernel_name):
+  the FFI function, its static arguments, core_rank, shared, and its source."""
+  from msjax.kernels import batched
+
+  name = lambda *static: batched.kernel_name(functools.partial(cpu_conv._ffi, *static), 3)
+  assert name(3, 3, 16, 16, 1, 1) == name(3, 3, 16, 16, 1, 1)
+  assert len({name(3, 3, 16, 16, 1, 1), name(3, 3, 16, 16, 0, 2), name(3, 3, 16, 32, 1, 1)}) == 3
+  assert name(3, 3, 16, 16, 1, 1).startswith("msjax.kernels.conv._ffi(3, 3, 16, 16, 1, 1) core_rank=3 shared=()")
+  partial = functools.partial(cpu_conv._forward_ffi, (8, 8), 16, 1, 1, "msjax_conv_forward")
+  assert batched.kernel_name(partial, 3, (1,)) != batched.kernel_name(partial, 3, ())
+
+  module = tmp_path / "edited_kernel.py"
+  names = []
+  for body in ("return x", "return x + 1"):
+    module.write_text(f"def ffi(x):\n  {body}\n")
+    batched._source_digest.cache_clear()
+    spec = importlib.util.spec_from_file_location("edited_kernel", module)
+    loaded = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(loaded)
+    names.append(batched.kernel_name(loaded.ffi, 2))
+  assert names[0] != names[1] and names[0].split(" source=")[0] == names[1].split(" source=")[0]
+
+
+def test_custom_partitioning_is_only_in_batched():
+  """batched.py is where msjax's custom calls get the name that keeps their
+  programs apart in the tests' cache (the test above); a custom_partitioning
+  elsewhere would go without one."""
+  repo = pathlib.Path(training_run.REPO)
+  users = [str(path.relative_to(repo)) for path in sorted((repo / "msjax").rglob("*.py"))
+           if "custom_partitioning" in path.read_text()]
+  assert users == ["msjax/kernels/batched.py"], users
 
 
 @needs_kernels

@@ -39,9 +39,13 @@ def runs(tmp_path_factory, cache_dir):
   coordinator = f"--coordinator=localhost:{_free_port()}"
   # All three processes at once: the two halves must meet at their collectives anyway.
   processes = [training_run.start(config, one, *MESH, devices=8, cache_dir=cache_dir)]
+  # The two halves compile without the persistent cache. jax keys a CPU
+  # program by the process's topology too, so process 1 never finds what
+  # process 0 wrote, and only process 0 writes: with a filled cache process 0
+  # would reach the first collective minutes ahead, past gloo's 30 s wait.
   processes += [
       training_run.start(config, two, *MESH, coordinator, "--num_processes=2", f"--process_id={i}",
-                         devices=4, cache_dir=cache_dir, log_path=f"{two}.{i}.log")
+                         devices=4, cache_dir=None, log_path=f"{two}.{i}.log")
       for i in range(2)
   ]
   codes = [p.wait(timeout=900) for p in processes]

@@ -66,9 +66,9 @@ def write_tiny_config(directory) -> str:
 
 def cache_environment(cache_dir) -> dict:
   """The variables that give a process the tests' persistent compilation cache
-  (tests/conftest.py), keeping every program it compiles."""
+  (tests/conftest.py), keeping every program it compiles, keyed as there."""
   return dict(JAX_COMPILATION_CACHE_DIR=str(cache_dir), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-              JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+              JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", JAX_REMOVE_CUSTOM_PARTITIONING_PTR_FROM_CACHE_KEY="1")
 
 
 def xla_flags(devices: int) -> str:
@@ -79,7 +79,12 @@ def xla_flags(devices: int) -> str:
 
 
 def environment(devices: int, cache_dir) -> dict:
-  return dict(os.environ, **cache_environment(cache_dir), JAX_PLATFORMS="cpu", HF_HUB_OFFLINE="1",
+  """A test subprocess's environment: `devices` CPU devices, the tests'
+  compilation cache in `cache_dir` (None: no persistent cache)."""
+  env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+  if cache_dir is not None:
+    env.update(cache_environment(cache_dir))
+  return dict(env, JAX_PLATFORMS="cpu", HF_HUB_OFFLINE="1",
               XLA_FLAGS=xla_flags(devices))
 
 
