@@ -529,11 +529,7 @@ import os, sys, jax, jax.numpy as jnp, numpy as np
 from jax import lax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from msjax.kernels import conv
-cache = sys.argv[1]
-jax.config.update("jax_compilation_cache_dir", cache)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
-jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-jax.config.update("jax_remove_custom_partitioning_ptr_from_cache_key", True)
+cache = os.environ["JAX_COMPILATION_CACHE_DIR"]  # with the rest of the tests' cache options
 mesh = Mesh(np.array(jax.devices()), ("data",))
 rng = np.random.default_rng(0)
 x, dy = rng.normal(size=(2, 8, 8, 2)).astype(np.float32), rng.normal(size=(2, 8, 8, 16)).astype(np.float32)
@@ -559,8 +555,8 @@ def test_sharded_programs_of_two_kernel_attributes_keep_two_cache_entries(tmp_pa
   way: two 2-device programs that differ only in the conv kernel gradient's
   padding attribute (same shapes) are two cache entries, and the second runs
   its own kernel, not one read back for the first."""
-  done = _fresh_process(_CACHED_TWICE, str(tmp_path / "cache"), XLA_FLAGS=training_run.xla_flags(2),
-                        JAX_PLATFORMS="cpu")
+  done = _fresh_process(_CACHED_TWICE, XLA_FLAGS=training_run.xla_flags(2), JAX_PLATFORMS="cpu",
+                        **training_run.cache_environment(tmp_path / "cache"))
   first, second, entries = done.stdout.split()
   assert float(first) < 1e-5 and float(second) < 1e-5, done.stdout
   assert entries == "2", done.stdout
