@@ -9,7 +9,6 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
 
 import numpy as np
 import pytest
@@ -49,7 +48,7 @@ def child(out_path):
   config = tiny_model_config()
   model = models.build_model(config)
   params = _with_sky(model, random_params(config, seed=4), config, (INPUT_SIZE, INPUT_SIZE))
-  directory = tempfile.mkdtemp(prefix="sharded_predictor_")
+  directory = os.path.join(os.path.dirname(out_path), "checkpoint")  # in the test's tmp_path
   checkpoint.save_model(directory, params, config)
   meshes = {
       "one": parallel.make_mesh(1, 1, devices=jax.devices()[:1]),
