@@ -14,6 +14,7 @@ from typing import Any
 
 import jax
 import numpy as np
+from absl import logging
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 MESH_AXES = ("data", "fsdp")
@@ -41,11 +42,33 @@ def initialize_distributed(coordinator: str | None = None, num_processes: int | 
   if coordinator is not None:
     jax.distributed.initialize(coordinator_address=coordinator, num_processes=int(num_processes),
                                process_id=int(process_id))
-    return True
-  if _under_cluster():
+  elif _under_cluster():
     jax.distributed.initialize()
-    return True
-  return False
+  else:
+    return False
+  no_persistent_cache_across_cpu_processes()
+  return True
+
+
+def no_persistent_cache_across_cpu_processes() -> bool:
+  """Turns jax's persistent compilation cache off in a multi-process CPU run
+  (with one warning); returns whether it did. Before the first compile.
+
+  jax keys a CPU program by its process's topology, which differs from process
+  to process, and writes entries from process 0 only: on a filled cache,
+  process 0 reads its programs back, the others compile theirs, and process 0
+  reaches the first collective minutes ahead, past gloo's 30 s rendezvous.
+  TPU and GPU runs keep the cache.
+  """
+  cache = jax.config.jax_compilation_cache_dir
+  if (not cache or not jax.config.jax_enable_compilation_cache or jax.process_count() == 1
+      or jax.default_backend() != "cpu"):
+    return False
+  logging.warning("msjax: the persistent compilation cache (%s) is off in this multi-process CPU run: jax keys "
+                  "CPU programs per process and writes them from process 0 only, so process 0 would reach the "
+                  "first collective ahead of the others, past gloo's 30 s wait", cache)
+  jax.config.update("jax_enable_compilation_cache", False)
+  return True
 
 
 def _under_cluster() -> bool:

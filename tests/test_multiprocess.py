@@ -39,19 +39,20 @@ def runs(tmp_path_factory, cache_dir):
   coordinator = f"--coordinator=localhost:{_free_port()}"
   # All three processes at once: the two halves must meet at their collectives anyway.
   processes = [training_run.start(config, one, *MESH, devices=8, cache_dir=cache_dir)]
-  # The two halves compile without the persistent cache. jax keys a CPU
-  # program by the process's topology too, so process 1 never finds what
-  # process 0 wrote, and only process 0 writes: with a filled cache process 0
-  # would reach the first collective minutes ahead, past gloo's 30 s wait.
+  # The two halves are given the cache and must turn it off themselves
+  # (parallel.no_persistent_cache_across_cpu_processes): a rerun on a filled
+  # cache timed out in gloo's rendezvous before they did.
   processes += [
       training_run.start(config, two, *MESH, coordinator, "--num_processes=2", f"--process_id={i}",
-                         devices=4, cache_dir=None, log_path=f"{two}.{i}.log")
+                         devices=4, cache_dir=cache_dir, log_path=f"{two}.{i}.log")
       for i in range(2)
   ]
   codes = [p.wait(timeout=900) for p in processes]
-  logs = [f"{one}.log", f"{two}.0.log", f"{two}.1.log"]
+  logs = [open(path).read() for path in (f"{one}.log", f"{two}.0.log", f"{two}.1.log")]
   for code, log in zip(codes, logs):
-    assert code == 0, training_run.output_tail(open(log).read())
+    assert code == 0, training_run.output_tail(log)
+  turned_off = [log.count("persistent compilation cache") for log in logs]
+  assert turned_off == [0, 1, 1], turned_off
   return one, two
 
 

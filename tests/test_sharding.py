@@ -42,6 +42,33 @@ def test_mesh_and_batch_size_errors_say_what_is_wrong():
     parallel.initialize_distributed(coordinator="localhost:1234")
 
 
+@pytest.mark.parametrize("processes, backend, turned_off", [(2, "cpu", True), (1, "cpu", False), (2, "tpu", False)])
+def test_a_multi_process_cpu_run_compiles_without_the_persistent_cache(tmp_path, monkeypatch, processes, backend,
+                                                                       turned_off):
+  """Only a multi-process CPU run loses the cache (tests/test_multiprocess.py
+  says why it must)."""
+  import jax
+  from absl import logging
+
+  monkeypatch.setattr(jax, "process_count", lambda: processes)
+  monkeypatch.setattr(jax, "default_backend", lambda: backend)
+  warnings = []
+  monkeypatch.setattr(logging, "warning", lambda message, *args: warnings.append(message % args))
+  before = jax.config.jax_compilation_cache_dir, jax.config.jax_enable_compilation_cache
+  jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+  jax.config.update("jax_enable_compilation_cache", True)
+  try:
+    assert parallel.no_persistent_cache_across_cpu_processes() == turned_off
+    assert jax.config.jax_enable_compilation_cache == (not turned_off)
+  finally:
+    jax.config.update("jax_compilation_cache_dir", before[0])
+    jax.config.update("jax_enable_compilation_cache", before[1])
+  assert len(warnings) == turned_off
+  if turned_off:
+    assert warnings[0].startswith(f"msjax: the persistent compilation cache ({tmp_path}) is off in this "
+                                  "multi-process CPU run"), warnings
+
+
 def _worker(out_path):
   import jax
   import ml_collections

@@ -80,11 +80,8 @@ def xla_flags(devices: int) -> str:
 
 def environment(devices: int, cache_dir) -> dict:
   """A test subprocess's environment: `devices` CPU devices, the tests'
-  compilation cache in `cache_dir` (None: no persistent cache)."""
-  env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
-  if cache_dir is not None:
-    env.update(cache_environment(cache_dir))
-  return dict(env, JAX_PLATFORMS="cpu", HF_HUB_OFFLINE="1",
+  compilation cache in `cache_dir`."""
+  return dict(os.environ, **cache_environment(cache_dir), JAX_PLATFORMS="cpu", HF_HUB_OFFLINE="1",
               XLA_FLAGS=xla_flags(devices))
 
 
