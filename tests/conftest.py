@@ -108,9 +108,8 @@ def pytest_configure(config):
   if not hasattr(config, "workerinput") and _folder_bytes(JAX_CACHE) > CACHE_MAX_BYTES:
     shutil.rmtree(JAX_CACHE)  # before any xdist worker starts
   jax.config.update("jax_compilation_cache_dir", JAX_CACHE)
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
-  jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-  jax.config.update("jax_remove_custom_partitioning_ptr_from_cache_key", True)
+  for name, value in training_run.CACHE_OPTIONS.items():
+    jax.config.update(name, value)
 
 
 def _folder_bytes(path: str) -> int:

@@ -77,8 +77,7 @@ def child(out_path):
 @pytest.mark.slow  # a process with 8 devices and a dozen compiles
 def test_sharded_predictor_equals_one_device_predictor(tmp_path, cache_dir):
   out = tmp_path / "depths.npz"
-  env = dict(os.environ, **training_run.cache_environment(cache_dir), XLA_FLAGS=training_run.xla_flags(8), JAX_PLATFORMS="cpu",
-             HF_HUB_OFFLINE="1", PYTHONPATH=os.pathsep.join([HERE, os.path.dirname(HERE)]))
+  env = dict(training_run.environment(8, cache_dir), PYTHONPATH=os.pathsep.join([HERE, os.path.dirname(HERE)]))
   run = subprocess.run([sys.executable, __file__, str(out)], env=env, capture_output=True, text=True,
                        timeout=900)
   assert run.returncode == 0, run.stderr[-3000:]
@@ -112,8 +111,7 @@ def test_eval_py_on_a_mesh_writes_the_one_device_results(tmp_path, cache_dir):
   save_tiny_checkpoint(tmp_path / "ckpt")
   results = {}
   for name, devices, mesh in (("one", 1, []), ("mesh", 8, ["--mesh_data=4", "--mesh_fsdp=2"])):
-    env = dict(os.environ, **training_run.cache_environment(cache_dir), HF_HUB_OFFLINE="1", JAX_PLATFORMS="cpu",
-               XLA_FLAGS=training_run.xla_flags(devices))
+    env = training_run.environment(devices, cache_dir)
     run = subprocess.run(
         [sys.executable, "eval.py", "--config=configs/eval.py:benchmark=synthetic", f"--checkpoint={tmp_path / 'ckpt'}",
          f"--workdir={tmp_path / name}", f"--input_size={INPUT_SIZE}", "--limit=3", "--noprogress", *mesh],

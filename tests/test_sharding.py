@@ -122,8 +122,7 @@ def _worker(out_path):
 @pytest.fixture(scope="module")
 def mesh_results(tmp_path_factory, cache_dir):
   out = tmp_path_factory.mktemp("sharding") / "results.npz"
-  env = dict(os.environ, **training_run.cache_environment(cache_dir), JAX_PLATFORMS="cpu",
-             XLA_FLAGS=training_run.xla_flags(8))
+  env = training_run.environment(8, cache_dir)
   done = subprocess.run([sys.executable, os.path.abspath(__file__), str(out)], env=env, capture_output=True,
                         text=True, timeout=900)
   assert done.returncode == 0, done.stderr[-4000:]

@@ -64,11 +64,17 @@ def write_tiny_config(directory) -> str:
   return path
 
 
+# The tests' persistent compilation cache (tests/conftest.py) keeps every
+# program, keyed without custom_partitioning's Python object id: jax's names.
+CACHE_OPTIONS = dict(jax_persistent_cache_min_compile_time_secs=0, jax_persistent_cache_min_entry_size_bytes=0,
+                     jax_remove_custom_partitioning_ptr_from_cache_key=True)
+
+
 def cache_environment(cache_dir) -> dict:
   """The variables that give a process the tests' persistent compilation cache
-  (tests/conftest.py), keeping every program it compiles, keyed as there."""
-  return dict(JAX_COMPILATION_CACHE_DIR=str(cache_dir), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-              JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", JAX_REMOVE_CUSTOM_PARTITIONING_PTR_FROM_CACHE_KEY="1")
+  in `cache_dir`, with CACHE_OPTIONS."""
+  return dict({name.upper(): str(int(value)) for name, value in CACHE_OPTIONS.items()},
+              JAX_COMPILATION_CACHE_DIR=str(cache_dir))
 
 
 def xla_flags(devices: int) -> str:
